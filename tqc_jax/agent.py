@@ -1,0 +1,240 @@
+"""What TQC and SAC share: the state pytree, the batch type, and one soft actor-critic step.
+
+An algorithm (tqc.py, sac.py) supplies only its critic ensemble, its critic loss and the value its
+actor maximises; `make_agent` builds the pure `init`, `update_fn` and `act` around them.
+Order within one step, as in the official TQC code: critic → target update → actor → temperature.
+The critic target and the actor loss use the temperature from before the step; the actor loss
+uses the critic just updated.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tqc_jax import losses
+from tqc_jax.config import _ActorCriticConfig
+from tqc_jax.networks import Actor, CriticEnsemble, sample_tanh_gaussian
+
+Params = Any
+Metrics = dict[str, jax.Array]
+
+
+class Transition(NamedTuple):
+    """One or many transitions; `discount` is 0 at a true termination and 1 at a time-limit truncation."""
+
+    obs: jax.Array  # (..., obs_size)
+    action: jax.Array  # (..., action_size), in [-1, 1]
+    reward: jax.Array  # (...,)
+    discount: jax.Array  # (...,)
+    next_obs: jax.Array  # (..., obs_size): the true next observation, also at truncation
+
+
+class HParams(NamedTuple):
+    """Traced settings: array leaves of the state, so a `vmap` over them is a sweep in one program."""
+
+    gamma: jax.Array
+    tau: jax.Array
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    target_entropy: jax.Array
+    n_dropped_per_critic: jax.Array | None = None  # TQC only; may be fractional (ACC's β)
+
+
+class AgentState(NamedTuple):
+    """Everything one learner carries; a pytree, so `vmap` over seeds or settings stacks it."""
+
+    actor_params: Params
+    critic_params: Params  # leading axis n_critics on every leaf
+    target_critic_params: Params
+    log_alpha: jax.Array
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    hparams: HParams
+    step: jax.Array  # int32: gradient steps taken
+    key: jax.Array
+
+
+TQCState = AgentState
+
+
+class Agent(NamedTuple):
+    """An algorithm as a NamedTuple of pure functions (optax style)."""
+
+    init: Callable[..., AgentState]  # init(key, hparams=None) -> AgentState
+    update_fn: Callable[[AgentState, Transition], tuple[AgentState, Metrics]]
+    act: Callable[..., jax.Array]  # act(actor_params, obs, key=None, deterministic=False)
+    critic_loss: Callable[..., tuple[jax.Array, Metrics]]
+    hparams: HParams  # defaults from the config, as numbers (not yet arrays)
+
+
+# critic_loss(critic_params, target_critic_params, actor_params, alpha, hparams, batch, key) -> (loss, metrics)
+CriticLossFn = Callable[[Params, Params, Params, jax.Array, HParams, Transition, jax.Array], tuple[jax.Array, Metrics]]
+# actor_value(critic_outputs (B, N, X), hparams) -> (B,) value the actor maximises
+ActorValueFn = Callable[[jax.Array, HParams], jax.Array]
+
+
+def check_sizes(obs_size: Any, action_size: Any) -> None:
+    for name, value in (("obs_size", obs_size), ("action_size", action_size)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}={value!r} is invalid: must be a positive integer")
+
+
+def check_batch(batch: Any, obs_size: int, action_size: int) -> None:
+    """Fail at trace time, with the field and shapes named, on a batch that does not fit the networks."""
+    missing = [f for f in Transition._fields if not hasattr(batch, f)]
+    if missing:
+        raise ValueError(f"batch must be a Transition with fields {Transition._fields}; missing {missing}")
+    expected = {
+        "obs": ("(batch, obs_size)", obs_size),
+        "action": ("(batch, action_size)", action_size),
+        "reward": ("(batch,)", None),
+        "discount": ("(batch,)", None),
+        "next_obs": ("(batch, obs_size)", obs_size),
+    }
+    batch_size = None
+    for name, (form, width) in expected.items():
+        shape = tuple(jnp.shape(getattr(batch, name)))
+        ndim = 1 if width is None else 2
+        bad = len(shape) != ndim or (width is not None and shape[-1] != width)
+        if not bad:
+            batch_size = shape[0] if batch_size is None else batch_size
+            bad = shape[0] != batch_size
+        if bad:
+            sizes = f"obs_size={obs_size}, action_size={action_size}"
+            raise ValueError(
+                f"batch.{name} has shape {shape}; the networks expect {form} ({sizes}) with one batch size "
+                f"for every field (batch.obs has shape {tuple(jnp.shape(batch.obs))})"
+            )
+
+
+def _adam_step(tx: optax.GradientTransformation, grads, opt_state, params, lr):
+    """Adam direction from optax, step size from the (traced) learning rate."""
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
+
+
+def make_agent(
+    cfg: _ActorCriticConfig,
+    obs_size: int,
+    action_size: int,
+    critic: CriticEnsemble,
+    critic_loss: CriticLossFn,
+    actor_value: ActorValueFn,
+    actor: Actor,
+    hparams: HParams,
+) -> Agent:
+    check_sizes(obs_size, action_size)
+    adam = optax.scale_by_adam()  # torch.optim.Adam's β1, β2, ε
+
+    def init(key: jax.Array, hparams_override: HParams | None = None) -> AgentState:
+        key, actor_key, critic_key = jax.random.split(key, 3)
+        obs = jnp.zeros((1, obs_size), jnp.float32)
+        action = jnp.zeros((1, action_size), jnp.float32)
+        actor_params = actor.init(actor_key, obs)
+        critic_params = critic.init(critic_key, obs, action)
+        log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
+        hp = hparams if hparams_override is None else hparams_override
+        hp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hp)
+        return AgentState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            # a copy, not an alias: the state is donated, and one buffer cannot be donated twice
+            target_critic_params=jax.tree.map(jnp.copy, critic_params),
+            log_alpha=log_alpha,
+            actor_opt_state=adam.init(actor_params),
+            critic_opt_state=adam.init(critic_params),
+            alpha_opt_state=adam.init(log_alpha),
+            hparams=hp,
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+        )
+
+    def update_fn(state: AgentState, batch: Transition) -> tuple[AgentState, Metrics]:
+        check_batch(batch, obs_size, action_size)
+        hp = state.hparams
+        key, target_key, actor_key = jax.random.split(state.key, 3)
+        alpha = jnp.exp(state.log_alpha)
+
+        critic_grad_fn = jax.value_and_grad(critic_loss, has_aux=True)
+        (critic_loss_value, critic_metrics), critic_grads = critic_grad_fn(
+            state.critic_params, state.target_critic_params, state.actor_params, alpha, hp, batch, target_key
+        )
+        critic_params, critic_opt_state = _adam_step(
+            adam, critic_grads, state.critic_opt_state, state.critic_params, hp.critic_lr
+        )
+        target_critic_params = losses.polyak(state.target_critic_params, critic_params, hp.tau)
+
+        def actor_objective(actor_params):
+            mean, log_std = actor.apply(actor_params, batch.obs)
+            action, log_prob = sample_tanh_gaussian(mean, log_std, actor_key)
+            value = actor_value(critic.apply(critic_params, batch.obs, action), hp)  # (B,)
+            return losses.actor_loss(alpha, log_prob, value), log_prob
+
+        (actor_loss_value, log_prob), actor_grads = jax.value_and_grad(actor_objective, has_aux=True)(
+            state.actor_params
+        )
+        actor_params, actor_opt_state = _adam_step(
+            adam, actor_grads, state.actor_opt_state, state.actor_params, hp.actor_lr
+        )
+
+        if cfg.autotune_alpha:
+            alpha_loss, alpha_grad = jax.value_and_grad(losses.temperature_loss)(
+                state.log_alpha, log_prob, hp.target_entropy
+            )
+            log_alpha, alpha_opt_state = _adam_step(
+                adam, alpha_grad, state.alpha_opt_state, state.log_alpha, hp.alpha_lr
+            )
+        else:  # fixed temperature (possibly 0, where log α = −inf would make the loss NaN)
+            alpha_loss = jnp.zeros((), jnp.float32)
+            log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
+
+        new_state = AgentState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=target_critic_params,
+            log_alpha=log_alpha,
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            hparams=hp,
+            step=state.step + 1,
+            key=key,
+        )
+        metrics = {
+            "critic_loss": critic_loss_value,
+            "actor_loss": actor_loss_value,
+            "alpha_loss": alpha_loss,
+            "alpha": alpha,
+            "entropy": -jnp.mean(log_prob),
+            **critic_metrics,
+        }
+        return new_state, metrics
+
+    def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None, deterministic: bool = False):
+        """Action in [-1, 1] for obs of shape (obs_size,) or (batch, obs_size); deterministic = tanh(mean)."""
+        mean, log_std = actor.apply(actor_params, obs)
+        if deterministic:
+            return jnp.tanh(mean)
+        if key is None:
+            raise ValueError("act(..., deterministic=False) needs a PRNG key to sample the action")
+        return sample_tanh_gaussian(mean, log_std, key)[0]
+
+    return Agent(init=init, update_fn=update_fn, act=act, critic_loss=critic_loss, hparams=hparams)
+
+
+def default_hparams(cfg: _ActorCriticConfig, action_size: int, **extra) -> HParams:
+    return HParams(
+        gamma=cfg.gamma,
+        tau=cfg.tau,
+        actor_lr=cfg.actor_lr,
+        critic_lr=cfg.critic_lr,
+        alpha_lr=cfg.alpha_lr,
+        target_entropy=cfg.resolved_target_entropy(action_size),
+        **extra,
+    )

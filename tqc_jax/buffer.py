@@ -1,0 +1,116 @@
+"""Replay ring buffer in device arrays: pure `init` / `add` / `sample` on a `BufferState` pytree.
+
+Every transition is one row of a single (capacity, row_size) array, so `add` is one scatter at
+(ptr + i) % capacity (in place when the state is donated; nothing is rolled or copied) and `sample`
+is one row gather for any leading shape, e.g. (utd, batch).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@flax.struct.dataclass
+class BufferState:
+    data: jax.Array  # (capacity, row_size): each leaf of a transition flattened into its columns
+    ptr: jax.Array  # int32: the next row to write
+    size: jax.Array  # int32: rows written so far, saturating at capacity
+    # static: how a row splits back into the example pytree (treedef, leaf shapes)
+    layout: Any = flax.struct.field(pytree_node=False)
+
+    @property
+    def capacity(self) -> int:
+        return self.data.shape[0]
+
+
+def _layout(example: Any) -> tuple[Any, tuple[tuple[int, ...], ...]]:
+    leaves, treedef = jax.tree.flatten(example)
+    if not leaves:
+        raise ValueError("example must be a pytree with at least one array leaf (e.g. a Transition)")
+    return treedef, tuple(tuple(int(d) for d in jnp.shape(leaf)) for leaf in leaves)
+
+
+def init(capacity: int, example: Any, dtype: Any = jnp.float32) -> BufferState:
+    """An empty buffer of `capacity` rows shaped like `example`, ONE transition without a batch axis."""
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"capacity={capacity!r} is invalid: must be a positive integer")
+    layout = _layout(example)
+    row_size = sum(math.prod(shape) for shape in layout[1])
+    return BufferState(
+        data=jnp.zeros((int(capacity), row_size), dtype),
+        ptr=jnp.zeros((), jnp.int32),
+        size=jnp.zeros((), jnp.int32),
+        layout=layout,
+    )
+
+
+def _to_rows(state: BufferState, transitions: Any) -> jax.Array:
+    treedef, shapes = state.layout
+    leaves, got_treedef = jax.tree.flatten(transitions)
+    if got_treedef != treedef:
+        raise ValueError(f"transitions have structure {got_treedef}, the buffer holds {treedef}")
+    n = None
+    columns = []
+    for i, (leaf, shape) in enumerate(zip(leaves, shapes)):
+        leaf_shape = tuple(jnp.shape(leaf))
+        if leaf_shape[1:] != shape or len(leaf_shape) != len(shape) + 1 or (n is not None and leaf_shape[0] != n):
+            raise ValueError(
+                f"transitions leaf {i} has shape {leaf_shape}; the buffer expects (n, *{shape}) "
+                f"with the same n for every leaf"
+            )
+        n = leaf_shape[0]
+        columns.append(jnp.reshape(leaf, (n, -1)).astype(state.data.dtype))
+    return jnp.concatenate(columns, axis=1)  # (n, row_size)
+
+
+def add(state: BufferState, transitions: Any) -> BufferState:
+    """Write n transitions (leading axis n) at rows (ptr + i) % capacity; n > capacity keeps the newest."""
+    rows = _to_rows(state, transitions)
+    n, capacity = rows.shape[0], state.capacity
+    if n == 0:
+        return state
+    skipped = max(n - capacity, 0)  # static: only the newest `capacity` rows can survive
+    rows = rows[skipped:]
+    index = (state.ptr + skipped + jnp.arange(rows.shape[0], dtype=jnp.int32)) % capacity
+    return state.replace(
+        data=state.data.at[index].set(rows, unique_indices=True),
+        ptr=((state.ptr + n) % capacity).astype(jnp.int32),
+        size=jnp.minimum(state.size + n, capacity).astype(jnp.int32),
+    )
+
+
+def _from_rows(state: BufferState, rows: jax.Array) -> Any:
+    treedef, shapes = state.layout
+    lead = rows.shape[:-1]
+    leaves, start = [], 0
+    for shape in shapes:
+        width = math.prod(shape)
+        leaves.append(rows[..., start : start + width].reshape(lead + shape))
+        start += width
+    return jax.tree.unflatten(treedef, leaves)
+
+
+def sample(state: BufferState, key: jax.Array, shape: tuple[int, ...] | int) -> Any:
+    """Uniform sample with replacement from the written rows, leading shape `shape`, in one gather.
+
+    Outside `jit`, an empty buffer raises; inside, its samples are NaN so the failure is not silent.
+    """
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    if not isinstance(state.size, jax.core.Tracer) and int(state.size) == 0:
+        raise ValueError("cannot sample from an empty replay buffer (size 0): add transitions first")
+    index = jax.random.randint(key, shape, 0, jnp.maximum(state.size, 1))
+    rows = state.data[index]  # (*shape, row_size)
+    rows = jnp.where(state.size > 0, rows, jnp.nan)
+    return _from_rows(state, rows)
+
+
+def size_bytes(capacity: int, example: Any, dtype: Any = jnp.float32) -> int:
+    """Device memory the buffer's array takes, for refusing buffers that cannot fit."""
+    row_size = sum(math.prod(shape) for shape in _layout(example)[1])
+    return int(capacity) * row_size * jnp.dtype(dtype).itemsize

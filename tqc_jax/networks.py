@@ -1,0 +1,127 @@
+"""Networks: a tanh-squashed Gaussian actor and a critic ensemble held as ONE stacked module.
+
+Layers use PyTorch's default initialisation (uniform in ±1/sqrt(fan_in) for weights and biases),
+as the official TQC code does, and optionally bf16 matmul operands with fp32 accumulation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN = -20.0
+LOG_STD_MAX = 2.0
+
+
+def _torch_uniform(fan_in: int):
+    bound = 1.0 / math.sqrt(fan_in)
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+class Dense(nn.Module):
+    """y = x W + b with fp32 params; `compute_dtype` sets the matmul operands, accumulation is fp32."""
+
+    features: int
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        fan_in = x.shape[-1]
+        kernel = self.param("kernel", _torch_uniform(fan_in), (fan_in, self.features))
+        bias = self.param("bias", _torch_uniform(fan_in), (self.features,))
+        dtype = jnp.dtype(self.compute_dtype)
+        y = jax.lax.dot_general(
+            x.astype(dtype),
+            kernel.astype(dtype),
+            (((x.ndim - 1,), (0,)), ((), ())),
+            preferred_element_type=jnp.float32,
+        )
+        return y + bias
+
+
+class MLP(nn.Module):
+    """ReLU MLP; optional LayerNorm before each activation (as in DroQ / FastSAC critics)."""
+
+    hidden: Sequence[int]
+    out: int
+    layer_norm: bool = False
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = Dense(width, self.compute_dtype)(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return Dense(self.out, self.compute_dtype)(x)
+
+
+class Actor(nn.Module):
+    """Gaussian policy head: returns (mean, log_std) of the pre-tanh action, log_std clipped to [-20, 2]."""
+
+    action_size: int
+    hidden: Sequence[int]
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.action_size, compute_dtype=self.compute_dtype)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def sample_tanh_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised a = tanh(mean + std·ε) and log π(a) with the exact tanh change of variables."""
+    std = jnp.exp(log_std)
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    pre_tanh = mean + std * eps
+    gauss_log_prob = -0.5 * eps**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u| (no 1e-6 fudge)
+    log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    log_prob = jnp.sum(gauss_log_prob - log_det, axis=-1)
+    return jnp.tanh(pre_tanh), log_prob
+
+
+class Critic(nn.Module):
+    """One critic: (obs, action) -> `n_outputs` values (M quantile atoms for TQC, 1 Q-value for SAC)."""
+
+    n_outputs: int
+    hidden: Sequence[int]
+    layer_norm: bool = False
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return MLP(self.hidden, self.n_outputs, self.layer_norm, self.compute_dtype)(x)
+
+
+class CriticEnsemble(nn.Module):
+    """N independent critics in one module: params carry a leading axis N; output (batch, N, n_outputs)."""
+
+    n_critics: int
+    n_outputs: int
+    hidden: Sequence[int]
+    layer_norm: bool = False
+    compute_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        stacked = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=-2,  # (..., N, n_outputs)
+            axis_size=self.n_critics,
+        )
+        return stacked(self.n_outputs, self.hidden, self.layer_norm, self.compute_dtype, name="critics")(obs, action)
