@@ -71,6 +71,8 @@ class Agent(NamedTuple):
     act: Callable[..., jax.Array]  # act(actor_params, obs, key=None, deterministic=False)
     critic_loss: Callable[..., tuple[jax.Array, Metrics]]
     hparams: HParams  # defaults from the config, as numbers (not yet arrays)
+    actor: Actor  # the flax modules, for users who evaluate the networks directly
+    critic: CriticEnsemble
 
 
 # critic_loss(critic_params, target_critic_params, actor_params, alpha, hparams, batch, key) -> (loss, metrics)
@@ -225,7 +227,15 @@ def make_agent(
             raise ValueError("act(..., deterministic=False) needs a PRNG key to sample the action")
         return sample_tanh_gaussian(mean, log_std, key)[0]
 
-    return Agent(init=init, update_fn=update_fn, act=act, critic_loss=critic_loss, hparams=hparams)
+    return Agent(
+        init=jax.jit(init),  # one compiled program instead of hundreds of eager initialiser ops
+        update_fn=update_fn,
+        act=act,
+        critic_loss=critic_loss,
+        hparams=hparams,
+        actor=actor,
+        critic=critic,
+    )
 
 
 def default_hparams(cfg: _ActorCriticConfig, action_size: int, **extra) -> HParams:

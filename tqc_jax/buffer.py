@@ -96,6 +96,11 @@ def _from_rows(state: BufferState, rows: jax.Array) -> Any:
     return jax.tree.unflatten(treedef, leaves)
 
 
+def view(state: BufferState) -> Any:
+    """All `capacity` rows as the example's pytree (leading axis capacity); rows past `size` are unwritten."""
+    return _from_rows(state, state.data)
+
+
 def sample(state: BufferState, key: jax.Array, shape: tuple[int, ...] | int) -> Any:
     """Uniform sample with replacement from the written rows, leading shape `shape`, in one gather.
 

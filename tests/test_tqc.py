@@ -1,0 +1,254 @@
+"""The pure TQC core: its critic loss re-derived in NumPy, purity under jit/vmap/scan, probes, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import ACT, OBS, agent_for, jit_update, random_batch, tiny_tqc, tree_allclose, tree_equal
+
+from tqc_jax import Transition, make_tqc
+from tqc_jax.networks import sample_tanh_gaussian
+
+
+def np_quantile_huber(theta, y, kappa):
+    """Vectorised NumPy form of REFERENCE §1's critic loss (the loop form is in test_losses.py)."""
+    M = theta.shape[-1]
+    tau = (2 * np.arange(1, M + 1) - 1) / (2 * M)
+    u = y[:, None, None, :] - theta[:, :, :, None]
+    h = np.where(np.abs(u) <= kappa, 0.5 * u**2, kappa * (np.abs(u) - 0.5 * kappa))
+    return np.mean(np.abs(tau[None, None, :, None] - (u < 0)) * h)
+
+
+def test_critic_loss_matches_numpy_derivation(key):
+    cfg = tiny_tqc(n_critics=3, n_quantiles=6, n_dropped_per_critic=2, gamma=0.95)
+    tqc = make_tqc(cfg, OBS, ACT)
+    state = tqc.init(key)
+    # make the target critic differ from the online one, so using the wrong one is caught
+    target = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(key, x.shape), state.target_critic_params)
+    batch = random_batch(jax.random.key(1), 12)
+    alpha, loss_key = jnp.float32(0.3), jax.random.key(2)
+    loss, metrics = jax.jit(tqc.critic_loss)(
+        state.critic_params, target, state.actor_params, alpha, state.hparams, batch, loss_key
+    )
+
+    mean, log_std = tqc.actor.apply(state.actor_params, batch.next_obs)
+    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, loss_key))
+    next_atoms = np.asarray(tqc.critic.apply(target, batch.next_obs, next_action), np.float64)  # (B, N, M)
+    kept = np.sort(next_atoms.reshape(12, -1), axis=1)[:, : 3 * (6 - 2)]
+    r, disc = np.asarray(batch.reward), np.asarray(batch.discount)
+    y = r[:, None] + 0.95 * disc[:, None] * (kept - 0.3 * next_log_prob[:, None])
+    theta = np.asarray(tqc.critic.apply(state.critic_params, batch.obs, batch.action), np.float64)
+    np.testing.assert_allclose(float(loss), np_quantile_huber(theta, y, 1.0), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["mean_target"]), y.mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["mean_q"]), theta.mean(), rtol=1e-5, atol=1e-7)
+    # the dropped atoms, per critic, add up to N·d
+    np.testing.assert_allclose(float(metrics["dropped_per_critic"].sum()), 3 * 2, rtol=1e-6)
+
+
+def test_no_gradient_reaches_target_critic_or_actor(key):
+    tqc = agent_for(tiny_tqc())
+    state = tqc.init(key)
+    batch = random_batch(key)
+    loss = lambda c, t, a: tqc.critic_loss(c, t, a, 0.5, state.hparams, batch, key)[0]  # noqa: E731
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(
+        state.critic_params, state.target_critic_params, state.actor_params
+    )
+    assert any(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(grads[0]))
+    for g in jax.tree.leaves(grads[1:]):
+        assert float(jnp.abs(g).max()) == 0.0
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.005, 0.3])
+def test_target_update_is_polyak(key, tau):
+    tqc = agent_for(tiny_tqc())
+    state = tqc.init(key, tqc.hparams._replace(tau=tau))
+    state = state._replace(target_critic_params=jax.tree.map(lambda x: x + 1.0, state.target_critic_params))
+    new, _ = jit_update(tiny_tqc())(state, random_batch(key))
+    expected = jax.tree.map(lambda t, c: (1 - tau) * t + tau * c, state.target_critic_params, new.critic_params)
+    assert tree_allclose(new.target_critic_params, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_update_changes_everything_it_should(key):
+    tqc = agent_for(tiny_tqc())
+    state = tqc.init(key)
+    new, metrics = jit_update(tiny_tqc())(state, random_batch(key))
+    for field in ("actor_params", "critic_params", "target_critic_params", "log_alpha"):
+        assert not tree_equal(getattr(state, field), getattr(new, field)), field
+    assert int(new.step) == 1 and not tree_equal(state.key, new.key)
+    expected = {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "mean_q", "mean_target",
+                "dropped_per_critic", "n_kept_atoms"}
+    assert expected <= set(metrics)
+    assert metrics["dropped_per_critic"].shape == (3,)
+
+
+def test_jit_equals_eager(key):
+    tqc = agent_for(tiny_tqc())
+    state, batch = tqc.init(key), random_batch(key)
+    eager_state, eager_metrics = tqc.update_fn(state, batch)
+    jit_state, jit_metrics = jit_update(tiny_tqc())(state, batch)
+    assert tree_allclose(eager_state, jit_state, rtol=1e-5, atol=1e-6)
+    assert tree_allclose(eager_metrics, jit_metrics, rtol=1e-5, atol=1e-6)
+
+
+def test_vmap_over_seeds(key):
+    tqc = agent_for(tiny_tqc())
+    states = jax.vmap(tqc.init)(jax.random.split(key, 4))
+    batch = random_batch(jax.random.key(7))
+    update = jax.jit(jax.vmap(tqc.update_fn, in_axes=(0, None)))
+    new, _ = update(states, batch)
+    kernels = np.asarray(new.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"])  # (4, obs, width)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            assert not np.allclose(kernels[i], kernels[j])
+    # the same key is the same run
+    again, _ = update(jax.vmap(tqc.init)(jax.random.split(key, 4)), batch)
+    assert tree_equal(new, again)
+    # a vmapped member equals the same seed run alone
+    alone, _ = jit_update(tiny_tqc())(tqc.init(jax.random.split(key, 4)[2]), batch)
+    assert tree_allclose(jax.tree.map(lambda x: x[2], new), alone, rtol=1e-5, atol=1e-6)
+
+
+def test_vmap_over_hyperparameters_is_one_program(key):
+    tqc = make_tqc(tiny_tqc(n_quantiles=6), OBS, ACT)
+    traces = []
+
+    def counted(state, batch):
+        traces.append(1)
+        return tqc.update_fn(state, batch)
+
+    lrs = jnp.array([1e-4, 1e-3, 1e-2])
+    drops = jnp.array([0.0, 1.0, 3.0])
+    states = jax.vmap(lambda lr, d: tqc.init(key, tqc.hparams._replace(critic_lr=lr, n_dropped_per_critic=d)))(lrs, drops)
+    update = jax.jit(jax.vmap(counted, in_axes=(0, None)))
+    new, metrics = update(states, random_batch(key))
+    new, metrics = update(new, random_batch(jax.random.key(1)))
+    assert len(traces) == 1 and update._cache_size() == 1
+    np.testing.assert_array_equal(metrics["n_kept_atoms"], [18, 15, 9])  # N·M − N·d with N=3, M=6
+    # a larger critic learning rate moves the critic further from the shared initialisation
+    moved = [float(sum(jnp.abs(a - b).sum() for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[i], new.critic_params)),
+                                                             jax.tree.leaves(tqc.init(key).critic_params))))
+             for i in range(3)]
+    assert moved[0] < moved[1] < moved[2]
+
+
+def test_scan_of_updates_traces_once_and_does_not_grow(key):
+    tqc = make_tqc(tiny_tqc(), OBS, ACT)
+    traces = []
+
+    def counted(state, batch):
+        traces.append(1)
+        return tqc.update_fn(state, batch)
+
+    def scanned(state, batches):
+        return jax.lax.scan(counted, state, batches)
+
+    def unrolled(state, batches):
+        out = []
+        for i in range(batches.reward.shape[0]):
+            state, m = tqc.update_fn(state, jax.tree.map(lambda x: x[i], batches))
+            out.append(m)
+        return state, out
+
+    state = tqc.init(key)
+    run = jax.jit(scanned)
+    batches32 = random_batch(key, lead=(32,))
+    new, metrics = run(state, batches32)
+    run(new, random_batch(jax.random.key(5), lead=(32,)))
+    assert len(traces) == 1 and run._cache_size() == 1
+    assert metrics["critic_loss"].shape == (32,) and int(new.step) == 32
+
+    # the compiled program of a scan is the same size at 4 and 32 updates; an unrolled loop grows with them
+    def program_size(fn, n):
+        return len(jax.jit(fn).lower(state, random_batch(key, lead=(n,))).as_text())
+
+    assert program_size(scanned, 32) < 1.05 * program_size(scanned, 4)
+    assert program_size(unrolled, 8) > 3 * program_size(unrolled, 2)
+
+
+def test_probe_constant_reward_converges_to_r_over_one_minus_gamma(key):
+    """r = 1, γ = 0.9, α = 0, never terminal: every atom's fixed point is r / (1 − γ) = 10."""
+    cfg = tiny_tqc(n_critics=2, n_quantiles=5, n_dropped_per_critic=1, gamma=0.9, tau=0.05, critic_lr=1e-3,
+                   actor_lr=1e-3, autotune_alpha=False, init_alpha=0.0)
+    tqc = make_tqc(cfg, OBS, ACT)
+    b = random_batch(jax.random.key(1), 64, lead=(3000,))
+    batches = b._replace(reward=jnp.ones_like(b.reward), discount=jnp.ones_like(b.discount))
+    state, metrics = jax.jit(lambda s, bs: jax.lax.scan(tqc.update_fn, s, bs))(tqc.init(key), batches)
+    np.testing.assert_allclose(float(metrics["mean_q"][-100:].mean()), 10.0, atol=0.3)
+    test = random_batch(jax.random.key(9), 256)
+    q = tqc.critic.apply(state.critic_params, test.obs, test.action)
+    np.testing.assert_allclose(float(q.mean()), 10.0, atol=0.3)
+
+
+def test_probe_one_step_bandit_actor_finds_best_action(key):
+    """One-step task, r = −‖a − a*‖²: the critic learns the bowl, the actor its bottom."""
+    best = jnp.array([0.5, -0.3])
+    cfg = tiny_tqc(n_critics=2, n_quantiles=5, n_dropped_per_critic=0, critic_lr=1e-3, actor_lr=1e-3,
+                   autotune_alpha=False, init_alpha=0.01)
+    tqc = make_tqc(cfg, OBS, ACT)
+    b = random_batch(jax.random.key(3), 128, lead=(2000,))
+    batches = b._replace(reward=-jnp.sum((b.action - best) ** 2, axis=-1), discount=jnp.zeros_like(b.discount))
+    state, _ = jax.jit(lambda s, bs: jax.lax.scan(tqc.update_fn, s, bs))(tqc.init(key), batches)
+    actions = tqc.act(state.actor_params, jax.random.normal(jax.random.key(4), (64, OBS)), deterministic=True)
+    np.testing.assert_allclose(np.asarray(actions).mean(0), best, atol=0.1)
+    assert float(jnp.abs(actions - best).max()) < 0.2
+
+
+def test_truncation_lowers_the_estimate(key):
+    """More atoms dropped, more pessimism: on the same data mean Q falls as d grows."""
+    tqc = make_tqc(tiny_tqc(n_critics=2, n_quantiles=10, gamma=0.9, tau=0.05, critic_lr=1e-3), OBS, ACT)
+    b = random_batch(jax.random.key(1), 64, lead=(600,))
+    batches = b._replace(discount=jnp.ones_like(b.discount))
+    states = jax.vmap(lambda d: tqc.init(key, tqc.hparams._replace(n_dropped_per_critic=d)))(jnp.array([0.0, 3.0, 6.0]))
+    _, metrics = jax.jit(jax.vmap(lambda s: jax.lax.scan(tqc.update_fn, s, batches)))(states)
+    q = np.asarray(metrics["mean_q"][:, -50:].mean(1))
+    assert q[0] > q[1] > q[2]
+
+
+def test_truncate_actor_uses_the_kept_atoms(key):
+    obs, batch = jnp.ones((4, OBS)), random_batch(key, 4)
+    state = agent_for(tiny_tqc()).init(key)
+    _, m_plain = jit_update(tiny_tqc())(state, batch)
+    _, m_trunc = jit_update(tiny_tqc(truncate_actor=True))(state, batch)
+    assert float(m_trunc["actor_loss"]) > float(m_plain["actor_loss"])  # −(smaller mean) is a larger loss
+    assert obs.shape == (4, OBS)
+
+
+def test_act_shapes_bounds_and_determinism(key):
+    tqc = agent_for(tiny_tqc())
+    params = tqc.init(key).actor_params
+    obs = jax.random.normal(key, (10, OBS)) * 10
+    a = tqc.act(params, obs, key)
+    assert a.shape == (10, ACT) and float(jnp.abs(a).max()) <= 1.0
+    assert tqc.act(params, obs[0], key).shape == (ACT,)
+    assert not np.allclose(a, tqc.act(params, obs, jax.random.key(1)))
+    np.testing.assert_array_equal(tqc.act(params, obs, deterministic=True), tqc.act(params, obs, deterministic=True))
+    with pytest.raises(ValueError, match="PRNG key"):
+        tqc.act(params, obs)
+
+
+@pytest.mark.parametrize(
+    "field,shape",
+    [("obs", (16, OBS + 1)), ("action", (16, ACT + 3)), ("reward", (16, 1)), ("discount", (15,)), ("next_obs", (16,))],
+)
+def test_mismatched_batch_is_a_clear_error(key, field, shape):
+    tqc = agent_for(tiny_tqc())
+    batch = random_batch(key)._replace(**{field: jnp.zeros(shape)})
+    for update in (tqc.update_fn, jax.jit(tqc.update_fn)):
+        with pytest.raises(ValueError, match=rf"batch\.{field} has shape \({shape[0]}"):
+            update(tqc.init(key), batch)
+
+
+def test_not_a_transition_is_a_clear_error(key):
+    tqc = agent_for(tiny_tqc())
+    with pytest.raises(ValueError, match="missing"):
+        tqc.update_fn(tqc.init(key), {"obs": jnp.zeros((4, OBS))})
+
+
+def test_state_round_trips_through_donation(key):
+    tqc = agent_for(tiny_tqc())
+    step = jax.jit(tqc.update_fn, donate_argnums=0)
+    state = tqc.init(key)
+    for i in range(3):
+        state, _ = step(state, random_batch(jax.random.key(i)))
+    assert int(state.step) == 3
+    assert isinstance(random_batch(key), Transition)
