@@ -1,0 +1,55 @@
+"""The SAC baseline: clipped double-Q target re-derived in NumPy, the same contract as TQC, a probe."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from conftest import ACT, OBS, agent_for, jit_update, random_batch, tiny_sac
+
+from tqc_jax.networks import sample_tanh_gaussian
+
+
+def test_critic_loss_matches_numpy_derivation(key):
+    cfg = tiny_sac(gamma=0.97)
+    sac = agent_for(cfg)
+    state = sac.init(key)
+    target = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(key, x.shape), state.target_critic_params)
+    batch = random_batch(jax.random.key(1), 10)
+    alpha, loss_key = jnp.float32(0.2), jax.random.key(2)
+    loss, metrics = jax.jit(sac.critic_loss)(
+        state.critic_params, target, state.actor_params, alpha, state.hparams, batch, loss_key
+    )
+    mean, log_std = sac.actor.apply(state.actor_params, batch.next_obs)
+    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, loss_key))
+    next_q = np.asarray(sac.critic.apply(target, batch.next_obs, next_action))[..., 0].min(axis=1)  # (B,)
+    y = np.asarray(batch.reward) + 0.97 * np.asarray(batch.discount) * (next_q - 0.2 * next_log_prob)
+    q = np.asarray(sac.critic.apply(state.critic_params, batch.obs, batch.action))[..., 0]  # (B, 2)
+    expected = sum(0.5 * np.mean((q[:, n] - y) ** 2) for n in range(2))
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["mean_target"]), y.mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_same_contract_as_tqc(key):
+    sac = agent_for(tiny_sac())
+    states = jax.vmap(sac.init)(jax.random.split(key, 3))
+    update = jax.jit(jax.vmap(lambda s, b: jax.lax.scan(sac.update_fn, s, b), in_axes=(0, None)))
+    new, metrics = update(states, random_batch(key, lead=(5,)))
+    assert metrics["critic_loss"].shape == (3, 5)
+    assert {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "mean_q", "mean_target"} <= set(metrics)
+    np.testing.assert_array_equal(new.step, [5, 5, 5])
+    action = sac.act(jax.tree.map(lambda x: x[0], new.actor_params), jnp.zeros((4, OBS)), deterministic=True)
+    assert action.shape == (4, ACT)
+
+
+def test_probe_constant_reward(key):
+    cfg = tiny_sac(gamma=0.9, tau=0.05, critic_lr=1e-3, autotune_alpha=False, init_alpha=0.0)
+    sac = agent_for(cfg)
+    b = random_batch(jax.random.key(1), 64, lead=(2500,))
+    batches = b._replace(reward=jnp.ones_like(b.reward), discount=jnp.ones_like(b.discount))
+    _, metrics = jax.jit(lambda s, bs: jax.lax.scan(sac.update_fn, s, bs))(sac.init(key), batches)
+    np.testing.assert_allclose(float(metrics["mean_q"][-100:].mean()), 10.0, atol=0.3)
+
+
+def test_single_update_is_finite(key):
+    sac = agent_for(tiny_sac())
+    state, metrics = jit_update(tiny_sac())(sac.init(key), random_batch(key))
+    assert np.isfinite(float(metrics["critic_loss"])) and int(state.step) == 1
