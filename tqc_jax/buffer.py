@@ -107,7 +107,11 @@ def sample(state: BufferState, key: jax.Array, shape: tuple[int, ...] | int) -> 
     Outside `jit`, an empty buffer raises; inside, its samples are NaN so the failure is not silent.
     """
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
-    if not isinstance(state.size, jax.core.Tracer) and int(state.size) == 0:
+    try:
+        empty = int(state.size) == 0
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
+        empty = False  # traced: the size is not known here
+    if empty:
         raise ValueError("cannot sample from an empty replay buffer (size 0): add transitions first")
     index = jax.random.randint(key, shape, 0, jnp.maximum(state.size, 1))
     rows = state.data[index]  # (*shape, row_size)
