@@ -93,6 +93,8 @@ class Plan:
     insert_capacities: tuple[int, ...]
     insert_calls: int
     child_timeout_s: float
+    unroll: int = 1  # lax.scan unroll of the update loop in the 'ours' rows
+    ours_configs: tuple[str, ...] = ("a", "b", "c")
     ours_envs: dict[str, tuple[str, ...]] = dataclasses.field(  # config label -> envs of the 'ours' rows
         default_factory=lambda: {label: tuple(ENVS) for label in NETS}
     )
@@ -247,7 +249,7 @@ def filled_buffer(rows: int, obs_size: int, act_size: int, seed: int):
     return buffer.add(state, random_transitions(jax.random.key(seed + 1), rows, obs_size, act_size))
 
 
-def make_train_call(agent, n_steps: int, batch: int) -> Callable:
+def make_train_call(agent, n_steps: int, batch: int, unroll: int = 1) -> Callable:
     """(agent_state, buffer_state, key) -> (agent_state, last metrics): sample (K, batch), scan K updates."""
     import jax
 
@@ -255,7 +257,7 @@ def make_train_call(agent, n_steps: int, batch: int) -> Callable:
 
     def train_call(agent_state, buffer_state, key):
         batches = buffer.sample(buffer_state, key, (n_steps, batch))
-        agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches)
+        agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=unroll)
         return agent_state, jax.tree.map(lambda m: m[-1], metrics)
 
     return jax.jit(train_call, donate_argnums=0)
@@ -272,7 +274,7 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
     )
     n_steps, batch = plan.ours_steps[spec["batch"]], spec["batch"]
     row = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, updates_per_call=n_steps,
-               tqc_config=dataclasses.asdict(cfg), device=jax.devices()[0].device_kind)
+               tqc_config=dataclasses.asdict(cfg), device=jax.devices()[0].device_kind, scan_unroll=plan.unroll)
     env_key = (spec["obs_size"], spec["action_size"])
     if env_key not in buffers:
         buffers[env_key] = jax.block_until_ready(filled_buffer(plan.buffer_rows, *env_key, seed))
@@ -283,7 +285,7 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
     state = agent.init(jax.random.key(seed))
     keys = jax.random.split(jax.random.key(seed + 2), plan.repeats + 1)
     start = time.perf_counter()
-    compiled = make_train_call(agent, n_steps, batch).lower(state, buffer_state, keys[0]).compile()
+    compiled = make_train_call(agent, n_steps, batch, plan.unroll).lower(state, buffer_state, keys[0]).compile()
     row["compile_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -310,7 +312,7 @@ def finish_update_row(row: dict[str, Any], times: list[float], n_steps: int, bat
 def run_ours(rec: Recorder, plan: Plan, seed: int) -> None:
     rec.section("ours (tqc_jax): sample (K, batch) from the device buffer + lax.scan of update_fn, one jit")
     buffers: dict = {}
-    for spec in update_specs(plan, ("a", "b", "c"), plan.ours_envs):
+    for spec in update_specs(plan, plan.ours_configs, plan.ours_envs):
         for dtype in plan.ours_dtypes[spec["config"]]:
             if rec.time_left() <= 0:
                 rec.add(dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, error="skipped: time budget spent"))
@@ -725,6 +727,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=os.environ.get("OUT") or str(REPO / "benchmarks" / "out"))
     p.add_argument("--only", default=",".join(SECTIONS), help=f"comma list of sections: {','.join(SECTIONS)}")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the 'ours' update loop")
+    p.add_argument("--configs", default="a,b,c", help="configs of the 'ours' rows, comma list of a,b,c")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per 'ours' row (default 5, quick 3)")
     p.add_argument("--budget-s", type=float, default=420.0, help="rows that would start later are skipped")
     p.add_argument("--child", choices=sorted(CHILD_BENCH), help=argparse.SUPPRESS)
@@ -743,6 +747,7 @@ def main(argv=None) -> None:
         child_main(args.child, json.loads(args.job))
         return
     plan = make_plan(args.quick, args.repeats)
+    plan = dataclasses.replace(plan, unroll=args.unroll, ours_configs=tuple(args.configs.split(",")))
     rec = Recorder(Path(args.out), collect_meta(args, plan), args.budget_s)
     log(f"device {rec.meta['device_kind']} ({rec.meta['jax_backend']}); writing to {rec.out_dir}; sections {args.only}")
     runners = {
