@@ -238,6 +238,12 @@ def test_mismatched_batch_is_a_clear_error(key, field, shape):
             update(tqc.init(key), batch)
 
 
+def test_hparams_of_the_wrong_algorithm_are_refused(key):
+    tqc = agent_for(tiny_tqc())
+    with pytest.raises(ValueError, match="hparams must have the fields"):
+        tqc.init(key, tqc.hparams._replace(n_dropped_per_critic=None))
+
+
 def test_not_a_transition_is_a_clear_error(key):
     tqc = agent_for(tiny_tqc())
     with pytest.raises(ValueError, match="missing"):

@@ -133,15 +133,22 @@ def make_agent(
 ) -> Agent:
     check_sizes(obs_size, action_size)
     adam = optax.scale_by_adam()  # torch.optim.Adam's β1, β2, ε
+    defaults = hparams
 
-    def init(key: jax.Array, hparams_override: HParams | None = None) -> AgentState:
+    def init(key: jax.Array, hparams: HParams | None = None) -> AgentState:
+        """A fresh state; `hparams` (default: the config's) may hold arrays, e.g. one value per vmapped seed."""
         key, actor_key, critic_key = jax.random.split(key, 3)
         obs = jnp.zeros((1, obs_size), jnp.float32)
         action = jnp.zeros((1, action_size), jnp.float32)
         actor_params = actor.init(actor_key, obs)
         critic_params = critic.init(critic_key, obs, action)
         log_alpha = jnp.log(jnp.asarray(cfg.init_alpha, jnp.float32))
-        hp = hparams if hparams_override is None else hparams_override
+        hp = defaults if hparams is None else hparams
+        if jax.tree.structure(hp) != jax.tree.structure(defaults):
+            raise ValueError(
+                f"hparams must have the fields of this agent's defaults {defaults} (start from "
+                f"agent.hparams._replace(...)); got {hp}"
+            )
         hp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hp)
         return AgentState(
             actor_params=actor_params,
@@ -232,7 +239,7 @@ def make_agent(
         update_fn=update_fn,
         act=act,
         critic_loss=critic_loss,
-        hparams=hparams,
+        hparams=defaults,
         actor=actor,
         critic=critic,
     )
