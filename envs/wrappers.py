@@ -1,0 +1,137 @@
+"""Batched, auto-resetting wrappers on Brax's `Env` interface that keep what bootstrapping needs.
+
+Brax's own `AutoResetWrapper` overwrites the last observation of an episode with the reset one
+(and replays one cached initial state). Here the true last observation is kept in
+`info['final_obs']`, time-limit truncation is `info['truncation']` (bootstrap), termination is
+`done & ~truncation` (no bootstrap), and every reset draws a fresh initial state.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+def _where_done(done: jax.Array, if_done: Any, otherwise: Any) -> Any:
+    """Per environment: leaves of `if_done` where done, else of `otherwise` (leading axis num_envs)."""
+
+    def pick(x, y):
+        mask = done.reshape(done.shape + (1,) * (jnp.ndim(x) - done.ndim)).astype(bool)
+        return jnp.where(mask, x, y)
+
+    return jax.tree.map(pick, if_done, otherwise)
+
+
+class Wrapper:
+    def __init__(self, env: Any):
+        self.env = env
+
+    @property
+    def observation_size(self) -> int:
+        return self.env.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def unwrapped(self) -> Any:
+        return getattr(self.env, "unwrapped", self.env)
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+class EpisodeWrapper(Wrapper):
+    """Ends an episode after `episode_length` env steps (each `action_repeat` simulator steps)."""
+
+    def __init__(self, env: Any, episode_length: int, action_repeat: int = 1):
+        super().__init__(env)
+        for name, value in (("episode_length", episode_length), ("action_repeat", action_repeat)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} is invalid: must be a positive integer")
+        self.episode_length = episode_length
+        self.action_repeat = action_repeat
+
+    def reset(self, rng: jax.Array):
+        state = self.env.reset(rng)
+        info = dict(state.info, steps=jnp.zeros(()), truncation=jnp.zeros(()))
+        return state.replace(info=info)
+
+    def step(self, state, action: jax.Array):
+        def one(carry, _):
+            next_state = self.env.step(carry, action)
+            return next_state, next_state.reward
+
+        if self.action_repeat == 1:
+            state = self.env.step(state, action)
+            reward = state.reward
+        else:  # as Brax: rewards of the repeated sub-steps add up
+            state, rewards = jax.lax.scan(one, state, None, length=self.action_repeat)
+            reward = jnp.sum(rewards, axis=0)
+        steps = state.info["steps"] + 1
+        terminated = state.done.astype(jnp.float32)
+        truncation = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
+        done = jnp.maximum(terminated, truncation)
+        info = dict(state.info, steps=steps, truncation=truncation)
+        return state.replace(reward=reward, done=done, info=info)
+
+
+class VmapWrapper(Wrapper):
+    """`num_envs` copies in lockstep: reset takes one key and splits it; step takes (num_envs, act)."""
+
+    def __init__(self, env: Any, num_envs: int):
+        super().__init__(env)
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} is invalid: must be a positive integer")
+        self.num_envs = num_envs
+
+    def reset(self, rng: jax.Array):
+        return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
+
+    def reset_each(self, keys: jax.Array):
+        """Reset every copy from its own key: keys (num_envs,)."""
+        return jax.vmap(self.env.reset)(keys)
+
+    def step(self, state, action: jax.Array):
+        return jax.vmap(self.env.step)(state, action)
+
+
+class AutoResetWrapper(Wrapper):
+    """Resets finished environments with a fresh initial state, keeping the final obs for the transition.
+
+    Wraps a `VmapWrapper`. After `step`, `obs` is what the policy sees next (a reset obs where the
+    episode ended), `info['final_obs']` the true next obs of the transition just taken, and
+    `reward`, `done`, `info['truncation']` describe that transition.
+    """
+
+    def __init__(self, env: Any):
+        super().__init__(env)
+        self.num_envs = env.num_envs
+
+    def reset(self, rng: jax.Array):
+        rng, reset_rng = jax.random.split(rng)
+        state = self.env.reset(reset_rng)
+        info = dict(state.info, final_obs=state.obs, reset_key=jax.random.split(rng, self.num_envs))
+        return state.replace(info=info)
+
+    def step(self, state, action: jax.Array):
+        reset_key = state.info["reset_key"]
+        inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key")}
+        stepped = self.env.step(state.replace(info=inner_info), action)
+        keys = jax.vmap(jax.random.split)(reset_key)  # (num_envs, 2)
+        fresh = self.env.reset_each(keys[:, 0])
+        done = stepped.done
+        shared = [k for k in stepped.info if k in fresh.info and k != "truncation"]
+        info = dict(stepped.info)
+        info.update(_where_done(done, {k: fresh.info[k] for k in shared}, {k: stepped.info[k] for k in shared}))
+        info.update(final_obs=stepped.obs, reset_key=keys[:, 1])
+        return stepped.replace(
+            pipeline_state=_where_done(done, fresh.pipeline_state, stepped.pipeline_state),
+            obs=_where_done(done, fresh.obs, stepped.obs),
+            info=info,
+        )

@@ -1,0 +1,134 @@
+"""Environment layer: the wrappers keep the true final obs and separate truncation from termination."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.core import EnvState
+from envs.pendulum import Pendulum
+from envs.wrappers import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+
+
+class Scripted:
+    """obs = [step count, reset id]; terminates when the action asks for it (action[0] > 0.5)."""
+
+    observation_size = 2
+    action_size = 1
+
+    def reset(self, rng):
+        reset_id = jax.random.uniform(rng, (), minval=100.0, maxval=200.0)
+        return EnvState(jnp.zeros(()), jnp.stack([jnp.zeros(()), reset_id]), jnp.zeros(()), jnp.zeros(()))
+
+    def step(self, state, action):
+        t = state.pipeline_state + 1
+        obs = jnp.stack([t, state.obs[1]])
+        return state.replace(pipeline_state=t, obs=obs, reward=t, done=(action[0] > 0.5).astype(jnp.float32))
+
+
+def scripted(num_envs=3, episode_length=4):
+    return AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), episode_length), num_envs))
+
+
+def test_truncation_keeps_final_obs_and_bootstraps():
+    env = scripted(num_envs=2, episode_length=3)
+    state = env.reset(jax.random.key(0))
+    first_ids = np.asarray(state.obs[:, 1])
+    step = jax.jit(env.step)
+    for t in (1, 2):
+        state = step(state, jnp.zeros((2, 1)))
+        np.testing.assert_array_equal(state.done, [0, 0])
+        np.testing.assert_array_equal(state.info["final_obs"][:, 0], [t, t])
+    state = step(state, jnp.zeros((2, 1)))  # third step: the time limit
+    np.testing.assert_array_equal(state.done, [1, 1])
+    np.testing.assert_array_equal(state.info["truncation"], [1, 1])
+    np.testing.assert_array_equal(state.info["final_obs"][:, 0], [3, 3])  # the true last obs, not the reset one
+    np.testing.assert_array_equal(state.info["final_obs"][:, 1], first_ids)
+    np.testing.assert_array_equal(state.obs[:, 0], [0, 0])  # the policy sees a fresh episode next
+    assert not np.isin(np.asarray(state.obs[:, 1]), first_ids).any()  # drawn afresh, not a cached start
+    np.testing.assert_array_equal(state.reward, [3, 3])  # the reward of the transition just taken
+    state = step(state, jnp.zeros((2, 1)))
+    np.testing.assert_array_equal(state.info["steps"], [1, 1])
+    np.testing.assert_array_equal(state.done, [0, 0])
+
+
+def test_termination_is_not_truncation():
+    env = scripted(num_envs=2, episode_length=10)
+    state = env.reset(jax.random.key(1))
+    state = env.step(state, jnp.array([[0.0], [1.0]]))  # env 1 terminates at its first step
+    np.testing.assert_array_equal(state.done, [0, 1])
+    np.testing.assert_array_equal(state.info["truncation"], [0, 0])
+    discount = 1.0 - state.done * (1.0 - state.info["truncation"])  # what the trainer stores
+    np.testing.assert_array_equal(discount, [1, 0])
+    np.testing.assert_array_equal(state.info["final_obs"][:, 0], [1, 1])
+    np.testing.assert_array_equal(state.obs[:, 0], [1, 0])  # env 1 restarted
+
+
+def test_termination_at_the_time_limit_is_termination():
+    env = scripted(num_envs=1, episode_length=2)
+    state = env.reset(jax.random.key(2))
+    state = env.step(state, jnp.zeros((1, 1)))
+    state = env.step(state, jnp.ones((1, 1)))  # terminates exactly at the limit: no bootstrap
+    np.testing.assert_array_equal(state.done, [1])
+    np.testing.assert_array_equal(state.info["truncation"], [0])
+
+
+def test_pendulum_matches_gymnasium_formulas():
+    env = Pendulum()
+    state = env.reset(jax.random.key(3))
+    theta, speed = map(float, state.pipeline_state)
+    for u in (1.0, -0.5, 0.3):
+        state = env.step(state, jnp.array([u]))
+        torque = 2.0 * u
+        angle = (theta + np.pi) % (2 * np.pi) - np.pi
+        reward = -(angle**2 + 0.1 * speed**2 + 0.001 * torque**2)
+        speed = np.clip(speed + (3 * 10 / 2 * np.sin(theta) + 3.0 * torque) * 0.05, -8, 8)
+        theta = theta + speed * 0.05
+        np.testing.assert_allclose(float(state.reward), reward, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(state.obs), [np.cos(theta), np.sin(theta), speed], rtol=1e-5, atol=1e-6)
+
+
+def test_make_pendulum_batched_and_jits_once():
+    env = envs.make("pendulum", num_envs=16, episode_length=200)
+    assert (env.observation_size, env.action_size) == (3, 1)
+    state = env.reset(jax.random.key(0))
+    assert state.obs.shape == (16, 3)
+    step = jax.jit(env.step)
+    for _ in range(3):
+        state = step(state, jnp.zeros((16, 1)))
+    assert step._cache_size() == 1
+
+
+def test_unknown_env_lists_valid_names():
+    with pytest.raises(ValueError, match=r"env='antt' is unknown: valid names are .*ant.*pendulum"):
+        envs.make("antt", 2)
+
+
+def test_bad_wrapper_settings():
+    with pytest.raises(ValueError, match="episode_length=0"):
+        envs.make("pendulum", 2, episode_length=0)
+    with pytest.raises(ValueError, match="num_envs=0"):
+        envs.make("pendulum", 0)
+    with pytest.raises(ValueError, match="env.backend='physx'"):
+        envs.make("ant", 2, backend="physx")
+
+
+def _brax_builds_and_steps(name, backend):
+    env = envs.make(name, num_envs=2, episode_length=10, backend=backend)
+    state = jax.jit(env.reset)(jax.random.key(0))
+    state = jax.jit(env.step)(state, jnp.zeros((2, env.action_size)))
+    assert state.obs.shape == (2, env.observation_size)
+    assert np.isfinite(np.asarray(state.obs)).all() and np.isfinite(np.asarray(state.reward)).all()
+    assert state.info["final_obs"].shape == state.obs.shape
+
+
+def test_a_brax_env_builds_and_steps():
+    _brax_builds_and_steps("inverted_pendulum", "positional")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", envs.BRAX_BACKENDS)
+@pytest.mark.parametrize("name", envs.BRAX_ENVS)
+def test_every_brax_env_and_backend(name, backend):
+    _brax_builds_and_steps(name, backend)
