@@ -1,0 +1,108 @@
+"""The on-device loop: transitions reach the buffer with the right final obs and discounts,
+one compiled iteration, and a short pendulum run clearly beats a random policy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_envs import Scripted
+
+import envs
+from envs.wrappers import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+from tqc_jax import TQCConfig, buffer, make_tqc
+from tqc_jax.train import TrainConfig, make_trainer
+
+SMALL = TQCConfig(n_critics=2, n_quantiles=10, critic_hidden=(32, 32), actor_hidden=(32, 32))
+
+
+def scripted_trainer(**overrides):
+    kw = dict(num_envs=4, unroll_length=5, updates_per_step=0.2, batch_size=8, buffer_capacity=1000,
+              warmup_steps=10_000, learning_starts=0, normalize_obs=False)
+    kw.update(overrides)
+    cfg = TrainConfig(**kw)
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), episode_length=3), cfg.num_envs))
+    agent = make_tqc(SMALL, Scripted.observation_size, Scripted.action_size)
+    return cfg, make_trainer(env, env, agent, cfg, eval_episode_length=3)
+
+
+def test_buffer_gets_true_final_obs_and_discounts():
+    cfg, trainer = scripted_trainer()
+    state = trainer.init(jax.random.key(0))
+    for _ in range(6):
+        state, metrics = trainer.iteration(state)
+    data = buffer.view(state.buffer)
+    n = int(state.buffer.size)
+    assert n == 6 * cfg.env_steps_per_iteration
+    obs, next_obs = np.asarray(data.obs)[:n], np.asarray(data.next_obs)[:n]
+    action, discount = np.asarray(data.action)[:n, 0], np.asarray(data.discount)[:n]
+    # every transition moves one step within ONE episode: step count +1, same episode id
+    np.testing.assert_array_equal(next_obs[:, 0], obs[:, 0] + 1)
+    np.testing.assert_array_equal(next_obs[:, 1], obs[:, 1])
+    terminated = action > 0.5  # the scripted env terminates on such actions
+    truncated = ~terminated & (next_obs[:, 0] == 3)  # the time limit, 3 steps
+    assert terminated.any() and truncated.any()
+    np.testing.assert_array_equal(discount[terminated], 0.0)
+    np.testing.assert_array_equal(discount[~terminated], 1.0)  # truncations bootstrap
+    np.testing.assert_array_equal(np.asarray(data.reward)[:n], next_obs[:, 0])
+    assert float(metrics["episodes_finished"]) > 0
+
+
+def test_iteration_compiles_once_and_learns_after_learning_starts():
+    cfg, trainer = scripted_trainer(learning_starts=40)
+    state = trainer.init(jax.random.key(1))
+    learning = []
+    for _ in range(5):
+        state, metrics = trainer.iteration(state)
+        learning.append(bool(metrics["learning"]))
+    assert trainer.iteration._cache_size() == 1
+    assert learning == [False, True, True, True, True]  # 20 env steps per iteration; starts at 40
+    assert int(state.agent.step) == 4 * cfg.updates_per_iteration
+    assert cfg.replay_ratio == pytest.approx(1 * 8 / 20)
+
+
+def test_warmup_actions_are_uniform_in_bounds():
+    cfg, trainer = scripted_trainer(unroll_length=50, updates_per_step=0.02)
+    state, _ = trainer.iteration(trainer.init(jax.random.key(2)))
+    actions = np.asarray(buffer.view(state.buffer).action)[: cfg.env_steps_per_iteration, 0]
+    assert actions.min() >= -1 and actions.max() <= 1
+    counts = np.histogram(actions, bins=4, range=(-1, 1))[0]
+    assert counts.min() > 30  # 200 draws, ~50 a bin
+
+
+@pytest.mark.parametrize("field,value", [("num_envs", 0), ("batch_size", -1), ("updates_per_step", 0.0),
+                                         ("reward_scale", float("nan")), ("normalize_obs", 1)])
+def test_bad_train_config(field, value):
+    with pytest.raises(ValueError, match=f"{field}="):
+        TrainConfig(**{field: value})
+
+
+def test_too_few_updates_per_iteration_is_refused():
+    with pytest.raises(ValueError, match="updates per iteration"):
+        TrainConfig(updates_per_step=0.1, unroll_length=2)
+
+
+def test_running_stats_match_numpy():
+    from tqc_jax.train import RunningStats
+
+    x = np.random.default_rng(0).normal(3.0, 2.0, size=(300, 4))
+    stats = RunningStats.create(4)
+    for chunk in np.split(x, 3):
+        stats = stats.update(jnp.asarray(chunk))
+    np.testing.assert_allclose(stats.mean, x.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats.var, x.var(0), rtol=1e-4)
+
+
+def test_short_pendulum_run_beats_random():
+    cfg = TrainConfig(num_envs=16, unroll_length=4, updates_per_step=4.0, batch_size=128, buffer_capacity=50_000,
+                      warmup_steps=2000, learning_starts=2000, seed=0)
+    env, eval_env = envs.make("pendulum", 16, episode_length=200), envs.make("pendulum", 16, episode_length=200)
+    agent = make_tqc(TQCConfig(n_critics=2, n_quantiles=25, critic_hidden=(64, 64), actor_hidden=(64, 64),
+                               actor_lr=1e-3, critic_lr=1e-3), 3, 1)
+    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=200)
+    state = trainer.init(jax.random.key(cfg.seed))
+    before = float(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(9))["eval_return_mean"])
+    for _ in range(24_000 // cfg.env_steps_per_iteration):
+        state, _ = trainer.iteration(state)
+    after = float(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(9))["eval_return_mean"])
+    assert before < -900  # a random policy: about -1150 on these starts
+    assert after > -600, (before, after)

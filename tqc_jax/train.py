@@ -1,0 +1,228 @@
+"""The on-device training loop: one jitted, donated iteration = env scan + buffer add + update scan.
+
+Per iteration: `unroll_length` vector steps of `num_envs` environments (policy → step → transition),
+ONE ring-buffer write of all of them, ONE buffer sample of (updates, batch), and a `lax.scan` of
+`update_fn`. The host only reads the metrics between iterations. Observations are stored raw and
+normalised with the running statistics when they are used, so the statistics can keep moving.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from tqc_jax import buffer
+from tqc_jax.agent import Agent, AgentState, Transition
+from tqc_jax.buffer import BufferState
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Settings of the on-device loop; every field validated with a message naming it."""
+
+    total_env_steps: int = 1_000_000
+    num_envs: int = 128
+    unroll_length: int = 1  # vector env steps per iteration
+    updates_per_step: float = 1.0  # gradient updates per vector env step (may be < 1 or > 1)
+    batch_size: int = 256
+    buffer_capacity: int = 1_000_000
+    warmup_steps: int = 10_000  # env steps (all envs together) of uniform random actions
+    learning_starts: int = 10_000  # env steps before the first update
+    normalize_obs: bool = True
+    reward_scale: float = 1.0
+    scan_unroll: int = 4  # lax.scan unroll of the update loop (10-15% at batch 256 on an H100)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
+                         ("buffer_capacity", 1), ("warmup_steps", 0), ("learning_starts", 0), ("scan_unroll", 1),
+                         ("seed", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+                raise ValueError(f"{name}={value!r} is invalid: must be an integer >= {lo}")
+        for name in ("updates_per_step", "reward_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name}={value!r} is invalid: must be a finite number > 0")
+        if not isinstance(self.normalize_obs, bool):
+            raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
+        if self.updates_per_iteration < 1:
+            raise ValueError(
+                f"updates_per_step={self.updates_per_step} with unroll_length={self.unroll_length} gives "
+                f"{self.updates_per_step * self.unroll_length} updates per iteration: must be >= 1 "
+                f"(raise unroll_length)"
+            )
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return int(round(self.updates_per_step * self.unroll_length))
+
+    @property
+    def replay_ratio(self) -> float:
+        """Samples drawn per new transition: updates × batch / env steps (comparable across setups)."""
+        return self.updates_per_iteration * self.batch_size / self.env_steps_per_iteration
+
+
+class RunningStats(NamedTuple):
+    """Running mean and variance of observations (Chan et al.'s parallel update)."""
+
+    count: jax.Array
+    mean: jax.Array
+    var: jax.Array
+
+    @classmethod
+    def create(cls, size: int) -> "RunningStats":
+        return cls(jnp.zeros(()), jnp.zeros((size,)), jnp.ones((size,)))
+
+    def update(self, x: jax.Array) -> "RunningStats":
+        x = x.reshape(-1, x.shape[-1])
+        n = x.shape[0]
+        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        return RunningStats(total, mean, m2 / total)
+
+    def normalize(self, x: jax.Array) -> jax.Array:
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
+
+
+class TrainState(NamedTuple):
+    agent: AgentState
+    buffer: BufferState
+    env_state: Any
+    obs_stats: RunningStats
+    episode_return: jax.Array  # (num_envs,) return of the running episodes
+    env_steps: jax.Array  # int32, all envs together
+    key: jax.Array
+
+
+class Trainer(NamedTuple):
+    init: Callable[[jax.Array], TrainState]
+    iteration: Callable[[TrainState], tuple[TrainState, dict]]  # jitted, state donated
+    evaluate: Callable[[AgentState, RunningStats, jax.Array], dict]  # jitted
+    policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
+
+
+def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000) -> Trainer:
+    """`env`, `eval_env`: from `envs.make(...)` (batched, auto-reset); `agent`: `make_tqc` / `make_sac`."""
+    if getattr(env, "num_envs", cfg.num_envs) != cfg.num_envs:
+        raise ValueError(f"num_envs={cfg.num_envs} does not match the environment's {env.num_envs}")
+    obs_size, action_size = env.observation_size, env.action_size
+    example = Transition(
+        obs=jnp.zeros((obs_size,)), action=jnp.zeros((action_size,)), reward=jnp.zeros(()),
+        discount=jnp.zeros(()), next_obs=jnp.zeros((obs_size,)),
+    )
+
+    def normalizer(stats: RunningStats):
+        return stats.normalize if cfg.normalize_obs else (lambda x: x)
+
+    def init(key: jax.Array) -> TrainState:
+        key, agent_key, env_key = jax.random.split(key, 3)
+        return TrainState(
+            agent=agent.init(agent_key),
+            buffer=buffer.init(cfg.buffer_capacity, example),
+            env_state=env.reset(env_key),
+            obs_stats=RunningStats.create(obs_size),
+            episode_return=jnp.zeros((cfg.num_envs,)),
+            env_steps=jnp.zeros((), jnp.int32),
+            key=key,
+        )
+
+    def env_step(carry, _):
+        state: TrainState = carry
+        key, policy_key, random_key = jax.random.split(state.key, 3)
+        obs = state.env_state.obs
+        policy_action = agent.act(state.agent.actor_params, normalizer(state.obs_stats)(obs), policy_key)
+        random_action = jax.random.uniform(random_key, policy_action.shape, minval=-1.0, maxval=1.0)
+        action = jnp.where(state.env_steps < cfg.warmup_steps, random_action, policy_action)
+        next_env_state = env.step(state.env_state, action)
+        truncation = next_env_state.info["truncation"]
+        done = next_env_state.done
+        transition = Transition(
+            obs=obs,
+            action=action,
+            reward=next_env_state.reward * cfg.reward_scale,
+            discount=1.0 - done * (1.0 - truncation),  # 0 only at a true termination
+            next_obs=next_env_state.info["final_obs"],  # the true next obs, also where the env reset
+        )
+        episode_return = state.episode_return + next_env_state.reward
+        finished = (jnp.sum(done), jnp.sum(episode_return * done))
+        new_state = state._replace(
+            env_state=next_env_state,
+            episode_return=episode_return * (1.0 - done),
+            env_steps=state.env_steps + cfg.num_envs,
+            key=key,
+        )
+        return new_state, (transition, finished)
+
+    def learn(state: TrainState) -> tuple[AgentState, dict]:
+        key, sample_key = jax.random.split(state.key)
+        batches = buffer.sample(state.buffer, sample_key, (cfg.updates_per_iteration, cfg.batch_size))
+        normalize = normalizer(state.obs_stats)
+        batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
+        agent_state, metrics = jax.lax.scan(agent.update_fn, state.agent, batches, unroll=cfg.scan_unroll)
+        return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    def iteration(state: TrainState) -> tuple[TrainState, dict]:
+        state, (transitions, (n_done, return_sum)) = jax.lax.scan(env_step, state, None, length=cfg.unroll_length)
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)  # (T·num_envs, ...)
+        state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
+        key, learn_key = jax.random.split(state.key)
+        learning = state.env_steps >= max(cfg.learning_starts, 1)
+        agent_state, metrics = jax.lax.cond(
+            learning,
+            lambda s: learn(s),
+            lambda s: (s.agent, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: learn(s)[1]))),
+            state._replace(key=learn_key),
+        )
+        episodes = jnp.sum(n_done)
+        metrics = dict(
+            metrics,
+            env_steps=state.env_steps,
+            learning=learning,
+            episodes_finished=episodes,
+            episode_return=jnp.where(episodes > 0, jnp.sum(return_sum) / jnp.maximum(episodes, 1), jnp.nan),
+            buffer_size=state.buffer.size,
+        )
+        return state._replace(agent=agent_state, key=key), metrics
+
+    def policy(actor_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return agent.act(actor_params, normalizer(stats)(obs), deterministic=True)
+
+    def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
+        """Deterministic policy on `eval_env` for one episode per eval env: return and length stats."""
+        env_state = eval_env.reset(key)
+        n = env_state.obs.shape[0]
+
+        def step(carry, _):
+            env_state, ret, length, alive = carry
+            action = policy(agent_state.actor_params, stats, env_state.obs)
+            env_state = eval_env.step(env_state, action)
+            ret = ret + alive * env_state.reward
+            length = length + alive
+            alive = alive * (1.0 - env_state.done)
+            return (env_state, ret, length, alive), None
+
+        init_carry = (env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n))
+        (_, ret, length, _), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
+        return dict(
+            eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret), eval_return_min=jnp.min(ret),
+            eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
+        )
+
+    return Trainer(
+        init=jax.jit(init),
+        iteration=jax.jit(iteration, donate_argnums=0),
+        evaluate=jax.jit(evaluate),
+        policy=policy,
+    )
