@@ -106,3 +106,23 @@ def test_short_pendulum_run_beats_random():
     after = float(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(9))["eval_return_mean"])
     assert before < -900  # a random policy: about -1150 on these starts
     assert after > -600, (before, after)
+
+
+def test_resume_from_checkpoint_equals_uninterrupted(tmp_path):
+    from tqc_jax import checkpoint
+
+    _, trainer = scripted_trainer(learning_starts=20)
+    state = trainer.init(jax.random.key(3))
+    for _ in range(3):
+        state, _ = trainer.iteration(state)
+    path = checkpoint.save(tmp_path / "checkpoints", 3, state)
+    assert checkpoint.latest(tmp_path / "checkpoints") == (3, path)
+    resumed = checkpoint.restore(path, trainer.init(jax.random.key(99)))  # template: any fresh state
+    for _ in range(3):
+        state, m1 = trainer.iteration(state)
+        resumed, m2 = trainer.iteration(resumed)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(resumed)):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bitwise
+    np.testing.assert_array_equal(m1["critic_loss"], m2["critic_loss"])

@@ -1,0 +1,63 @@
+"""Orbax checkpoints of a WHOLE training state (any pytree: agent, critics, targets, α, optimisers,
+normaliser, buffer, env state, counters, keys) and their exact restore.
+
+Leaves are saved flat (typed PRNG keys as their raw key data) and restored into the structure of a
+template state, e.g. a fresh `trainer.init(key)`: so custom pytree nodes need no orbax support.
+Orbax writes to a temporary folder and renames it when complete, so a crash never leaves a
+half-written checkpoint in place of a good one.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+_STEP_DIR = re.compile(r"^step_(\d+)$")
+
+
+def _is_key(x: Any) -> bool:
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def save(directory: str | Path, step: int, state: Any) -> Path:
+    """Write `state` to DIRECTORY/step_STEP and return that path."""
+    path = Path(directory).resolve() / f"step_{int(step)}"
+    leaves = jax.tree.leaves(state)
+    flat = {f"{i:05d}": np.asarray(jax.random.key_data(x) if _is_key(x) else x) for i, x in enumerate(leaves)}
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(path, flat, force=True)
+    checkpointer.wait_until_finished()
+    return path
+
+
+def restore(path: str | Path, template: Any) -> Any:
+    """Read a checkpoint written by `save` into the structure (and key types) of `template`."""
+    leaves, treedef = jax.tree.flatten(template)
+    abstract = {
+        f"{i:05d}": jax.ShapeDtypeStruct(np.shape(jax.random.key_data(x) if _is_key(x) else x),
+                                         (jax.random.key_data(x) if _is_key(x) else jnp.asarray(x)).dtype)
+        for i, x in enumerate(leaves)
+    }
+    flat = ocp.StandardCheckpointer().restore(Path(path).resolve(), abstract)
+    if len(flat) != len(leaves):
+        raise ValueError(f"checkpoint {path} holds {len(flat)} arrays; the template state has {len(leaves)}")
+    restored = []
+    for i, x in enumerate(leaves):
+        value = jnp.asarray(flat[f"{i:05d}"])
+        restored.append(jax.random.wrap_key_data(value, impl=jax.random.key_impl(x)) if _is_key(x) else value)
+    return jax.tree.unflatten(treedef, restored)
+
+
+def latest(directory: str | Path) -> tuple[int, Path] | None:
+    """(step, path) of the newest complete checkpoint in `directory`, or None."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None
+    steps = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _STEP_DIR.match(p.name)) and p.is_dir()]
+    return max(steps) if steps else None
