@@ -7,6 +7,13 @@ from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import SACState, make_sac
 from tqc_jax.tqc import make_tqc
 
+
+def load_policy(run_dir):
+    """A jitted, deterministic `obs -> action` from a training run's newest checkpoint."""
+    from tqc_jax.run import load_policy as _load  # the trainer's dependencies load only when asked
+
+    return _load(run_dir)
+
 __all__ = [
     "Agent",
     "AgentState",
@@ -21,5 +28,6 @@ __all__ = [
     "losses",
     "make_sac",
     "make_tqc",
+    "load_policy",
     "networks",
 ]

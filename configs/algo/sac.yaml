@@ -1,0 +1,15 @@
+# SAC with clipped double-Q: the baseline
+name: sac
+n_critics: 2
+critic_hidden: [256, 256]
+actor_hidden: [256, 256]
+critic_layer_norm: false
+gamma: 0.99
+tau: 0.005
+actor_lr: 3.0e-4
+critic_lr: 3.0e-4
+alpha_lr: 3.0e-4
+init_alpha: 1.0
+autotune_alpha: true
+target_entropy: null
+compute_dtype: float32

@@ -1,0 +1,32 @@
+# python -m tqc_jax.run env=ant algo=tqc num_envs=... ; every key below can be overridden on the command line
+defaults:          # later entries win: an env's preset overrides the algorithm's and these defaults
+  - _self_
+  - algo: tqc
+  - env: pendulum
+
+seed: 0
+run_dir: null            # default: runs/<env>_<algo>_<date-time>
+resume: null             # a run directory: continue its latest checkpoint
+eval_every: 10000        # env steps
+eval_envs: 16
+checkpoint_every: 50000  # env steps; also at the end
+progress: true
+
+total_env_steps: 100000
+num_envs: 128
+unroll_length: 1
+updates_per_step: 1.0
+batch_size: 256
+buffer_capacity: 1000000
+warmup_steps: 10000
+learning_starts: 10000
+normalize_obs: true
+reward_scale: 1.0
+scan_unroll: 4
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,19 @@
+# @package _global_
+# Brax inverted_pendulum. Starting defaults, not yet tuned (the trainer issue's benchmark tunes them); d from the TQC paper where it has one
+env:
+  name: inverted_pendulum
+  episode_length: 1000
+  backend: positional
+  action_repeat: 1
+total_env_steps: 5000000
+num_envs: 1024
+unroll_length: 8
+updates_per_step: 1.0
+batch_size: 8192
+buffer_capacity: 1000000
+warmup_steps: 32768
+learning_starts: 32768
+algo:
+  n_dropped_per_critic: 2
+eval_every: 200000
+checkpoint_every: 1000000

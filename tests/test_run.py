@@ -1,0 +1,101 @@
+"""The CLI and the run directory: files written, resume, NaN faults keep the last good checkpoint."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+import envs
+from envs.pendulum import Pendulum
+from tqc_jax import checkpoint
+from tqc_jax.run import NonFiniteError, load_policy, run
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["env=pendulum", "total_env_steps=1024", "num_envs=8", "unroll_length=4", "updates_per_step=1.0",
+        "batch_size=32", "buffer_capacity=4096", "warmup_steps=256", "learning_starts=256", "eval_every=512",
+        "checkpoint_every=512", "eval_envs=4", "algo.n_critics=2", "algo.n_quantiles=5",
+        "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "env.episode_length=50"]
+
+
+def tiny_cfg(run_dir, *extra):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        return compose("config", overrides=TINY + [f"run_dir={run_dir}", *extra])
+
+
+def test_cli_trains_and_writes_the_run_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}"],
+                            capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "eval return" in result.stdout
+    assert (run_dir / "config.yaml").exists() and list((run_dir / "tb").iterdir())
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024]
+    assert {"critic_loss", "eval_return_mean", "eval_return_std", "eval_length_mean"} <= set(rows[0])
+    assert checkpoint.latest(run_dir / "checkpoints")[0] == 1024
+    policy = load_policy(run_dir)
+    action = policy(np.zeros((3, 3), np.float32))
+    assert action.shape == (3, 1) and np.abs(np.asarray(action)).max() <= 1
+
+
+def test_unknown_config_key_fails_with_hydras_message(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
+                            capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert result.returncode != 0
+    assert "no_such_key" in result.stderr
+
+
+def test_resume_continues_to_the_same_result(tmp_path):
+    full = run(tiny_cfg(tmp_path / "full"))
+    part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512"))
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part"), resolve=True)
+    cfg["resume"] = str(part)
+    resumed = run(cfg)
+    a = list(csv.DictReader((full / "metrics.csv").open()))[-1]
+    b = list(csv.DictReader((resumed / "metrics.csv").open()))[-1]
+    assert a["env_steps"] == b["env_steps"] == "1024"
+    for key in ("critic_loss", "actor_loss", "eval_return_mean"):
+        assert a[key] == b[key], key  # bitwise on CPU
+
+
+class NaNPendulum(Pendulum):
+    """Observations turn NaN after the 30th step of an episode."""
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        t = state.info.get("t", jnp.zeros(())) + 1
+        obs = jnp.where(t > 30, jnp.nan, state.obs)
+        return state.replace(obs=obs, info=dict(state.info, t=t))
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(info=dict(state.info, t=jnp.zeros(())))
+
+
+def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setitem(envs._REGISTRY, "nan_pendulum", lambda backend=None, **kw: NaNPendulum())
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
+                                          "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
+                                 resolve=True)
+    cfg["env"]["name"] = "nan_pendulum"
+    with pytest.raises(NonFiniteError, match=r"non-finite .* at env step \d+"):
+        run(cfg)
+    step, path = checkpoint.latest(tmp_path / "nan" / "checkpoints")
+    assert step == 128  # 30 steps of 4-step iterations in: the checkpoint at 128 env steps was the last good one
+    good = checkpoint.restore(path, _template(cfg))
+    assert np.isfinite(np.asarray(good.env_state.obs)).all()
+
+
+def _template(cfg):
+    from tqc_jax.run import build
+
+    trainer, train_cfg, _ = build(cfg)
+    return trainer.init(jax.random.key(train_cfg.seed))

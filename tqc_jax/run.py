@@ -1,0 +1,226 @@
+"""`python -m tqc_jax.run env=ant algo=tqc num_envs=4096 seed=3`: train on device, write a run directory.
+
+The run directory holds config.yaml (resolved), metrics.csv, TensorBoard events (tb/), orbax
+checkpoints of the whole training state (checkpoints/step_N) and the final policy
+(`tqc_jax.load_policy(run_dir)`). `resume=RUN_DIR` continues the newest checkpoint of a run.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from tqc_jax import buffer, checkpoint
+from tqc_jax.config import SACConfig, TQCConfig
+from tqc_jax.sac import make_sac
+from tqc_jax.tqc import make_tqc
+from tqc_jax.train import TrainConfig, make_trainer
+
+_TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
+
+
+class NonFiniteError(RuntimeError):
+    """Training produced a NaN or inf; the message names the step and the quantity."""
+
+
+def build(cfg: Any):
+    """(trainer, train config, agent) from a resolved Hydra/OmegaConf config (or a plain dict)."""
+    cfg = _as_dict(cfg)
+    algo = dict(cfg["algo"])
+    name = algo.pop("name")
+    configs = {"tqc": (TQCConfig, make_tqc), "sac": (SACConfig, make_sac)}
+    if name not in configs:
+        raise ValueError(f"algo.name={name!r} is invalid: must be one of {sorted(configs)}")
+    config_cls, make_agent = configs[name]
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = set(algo) - fields - (_TQC_ONLY if name == "sac" else set())
+    if unknown:
+        raise ValueError(f"algo has unknown keys {sorted(unknown)} for {name}; allowed: {sorted(fields)}")
+    algo_cfg = config_cls(**{k: v for k, v in algo.items() if k in fields})
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
+    env_cfg = cfg["env"]
+    env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
+                  action_repeat=env_cfg.get("action_repeat", 1))
+    env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
+    eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)
+    agent = make_agent(algo_cfg, env.observation_size, env.action_size)
+    trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"])
+    return trainer, train_cfg, agent
+
+
+def _as_dict(cfg: Any) -> dict:
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:
+        pass
+    return dict(cfg)
+
+
+def _check_buffer_fits(train_cfg: TrainConfig, obs_size: int, action_size: int) -> None:
+    example = (np.zeros(obs_size), np.zeros(action_size), np.zeros(()), np.zeros(()), np.zeros(obs_size))
+    need = buffer.size_bytes(train_cfg.buffer_capacity, example)
+    stats = jax.devices()[0].memory_stats() or {}
+    limit = stats.get("bytes_limit")
+    if limit and need > 0.8 * (limit - stats.get("bytes_in_use", 0)):
+        raise ValueError(
+            f"buffer_capacity={train_cfg.buffer_capacity} needs {need / 1e9:.2f} GB of device memory; "
+            f"{(limit - stats.get('bytes_in_use', 0)) / 1e9:.2f} GB are free: lower buffer_capacity"
+        )
+
+
+def _scalars(metrics: dict) -> dict[str, float]:
+    out = {}
+    for k, v in metrics.items():
+        v = np.asarray(v)
+        if v.ndim == 0:
+            out[k] = float(v)
+        else:
+            out.update({f"{k}_{i}": float(x) for i, x in enumerate(v.ravel())})
+    return out
+
+
+def _check_finite(step: int, metrics: dict[str, float], obs: Any) -> None:
+    for name in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):
+        if name in metrics and not math.isfinite(metrics[name]):
+            raise NonFiniteError(f"non-finite {name} ({metrics[name]}) at env step {step}; the run stopped")
+    if not np.isfinite(np.asarray(obs)).all():
+        raise NonFiniteError(f"non-finite observation at env step {step}; the run stopped")
+
+
+def run(cfg: Any) -> Path:
+    """Train as `cfg` says; return the run directory.
+
+    Non-finite losses or observations are checked at every logging point (eval or checkpoint), before
+    the checkpoint is written: the run stops with NonFiniteError and the last good checkpoint stays.
+    """
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+    cfg = _as_dict(cfg)
+    resume = cfg.get("resume")
+    run_dir = Path(resume or cfg.get("run_dir") or
+                   f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    trainer, train_cfg, agent = build(cfg)
+    _check_buffer_fits(train_cfg, trainer_obs_size(cfg), trainer_action_size(cfg))
+    if not resume:
+        _write_config(run_dir / "config.yaml", cfg)
+
+    state = trainer.init(jax.random.key(train_cfg.seed))
+    if resume:
+        found = checkpoint.latest(run_dir / "checkpoints")
+        if found is None:
+            raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
+        state = checkpoint.restore(found[1], state)
+    writer = _tensorboard(run_dir / "tb")
+    csv_path = run_dir / "metrics.csv"
+    per_iteration = train_cfg.env_steps_per_iteration
+    n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
+    start_iteration = int(state.env_steps) // per_iteration
+    eval_every = max(int(cfg.get("eval_every", 10_000)) // per_iteration, 1)
+    checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
+    print(f"run_dir {run_dir}: {n_iterations} iterations of {per_iteration} env steps, "
+          f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
+    t0, last_eval, rows = time.time(), float("nan"), []
+    eval_key = jax.random.key(train_cfg.seed + 1)
+    for it in range(start_iteration, n_iterations):
+        state, metrics = trainer.iteration(state)
+        done_it = it + 1
+        if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
+            step = int(state.env_steps)
+            row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
+            _check_finite(step, row, state.env_state.obs)
+            if done_it % eval_every == 0 or done_it == n_iterations:
+                k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
+                row.update(_scalars(trainer.evaluate(state.agent, state.obs_stats, k)))
+                last_eval = row["eval_return_mean"]
+            rows.append(row)
+            _append_csv(csv_path, row)
+            if writer is not None:
+                for k, v in row.items():
+                    writer.add_scalar(k, v, step)
+                writer.flush()
+            if done_it % checkpoint_every == 0 or done_it == n_iterations:
+                checkpoint.save(run_dir / "checkpoints", step, state)
+            if cfg.get("progress", True):
+                rate = (step - start_iteration * per_iteration) / max(time.time() - t0, 1e-9)
+                eta = (train_cfg.total_env_steps - step) / max(rate, 1e-9)
+                print(f"[{step:>10,d}/{train_cfg.total_env_steps:,d}] {rate:,.0f} steps/s  "
+                      f"eval return {last_eval:,.1f}  ETA {eta:,.0f} s", flush=True)
+    if writer is not None:
+        writer.close()
+    return run_dir
+
+
+def trainer_obs_size(cfg: dict) -> int:
+    return envs.make_single(cfg["env"]["name"], cfg["env"].get("backend")).observation_size
+
+
+def trainer_action_size(cfg: dict) -> int:
+    return envs.make_single(cfg["env"]["name"], cfg["env"].get("backend")).action_size
+
+
+def _write_config(path: Path, cfg: dict) -> None:
+    from omegaconf import OmegaConf
+
+    path.write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def _tensorboard(path: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(path))
+
+
+def load_policy(run_dir: str | Path):
+    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint."""
+    from omegaconf import OmegaConf
+
+    run_dir = Path(run_dir)
+    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    trainer, train_cfg, _ = build(cfg)
+    found = checkpoint.latest(run_dir / "checkpoints")
+    if found is None:
+        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
+    state = checkpoint.restore(found[1], trainer.init(jax.random.key(train_cfg.seed)))
+    actor_params, stats = state.agent.actor_params, state.obs_stats
+    return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
+
+
+def main() -> None:
+    import hydra
+
+    @hydra.main(config_path=str(Path(__file__).resolve().parents[1] / "configs"), config_name="config",
+                version_base=None)
+    def _main(cfg) -> None:
+        run(cfg)
+
+    _main()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
