@@ -37,6 +37,7 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     assert "eval return" in result.stdout
     assert (run_dir / "config.yaml").exists() and list((run_dir / "tb").iterdir())
+    assert (run_dir / "learning_curve.png").stat().st_size > 10_000
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [512, 1024]
     assert {"critic_loss", "eval_return_mean", "eval_return_std", "eval_length_mean"} <= set(rows[0])
@@ -99,3 +100,26 @@ def _template(cfg):
 
     trainer, train_cfg, _ = build(cfg)
     return trainer.init(jax.random.key(train_cfg.seed))
+
+
+def test_evaluate_cli_on_pendulum(tmp_path):
+    from tqc_jax.evaluate import main
+
+    run_dir = run(tiny_cfg(tmp_path / "p", "total_env_steps=256", "eval_every=256", "checkpoint_every=256"))
+    main([f"run_dir={run_dir}", "episodes=3"])
+    result = __import__("json").loads((run_dir / "evaluation.json").read_text())
+    assert result["episodes"] == 3 and result["checkpoint_step"] == 256
+    assert result["eval_return_min"] <= result["eval_return_mean"] <= result["eval_return_max"]
+    with pytest.raises(SystemExit, match="unknown keys"):
+        main([f"run_dir={run_dir}", "episode=3"])
+
+
+def test_brax_html_render(tmp_path):
+    from tqc_jax.evaluate import evaluate
+
+    run_dir = run(tiny_cfg(tmp_path / "ip", "env=inverted_pendulum", "total_env_steps=64", "eval_every=64",
+                           "checkpoint_every=64", "env.episode_length=20"))
+    result = evaluate(run_dir, episodes=2, render=True)
+    html = Path(result["render"]).read_text()
+    assert html.startswith("<!DOCTYPE html>") and "Brax visualizer" in html and "var system" in html
+    assert len(html) > 2000  # the compressed system and trajectory are embedded

@@ -151,7 +151,8 @@ def run(cfg: Any) -> Path:
             _append_csv(csv_path, row)
             if writer is not None:
                 for k, v in row.items():
-                    writer.add_scalar(k, v, step)
+                    if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
+                        writer.add_scalar(k, v, step)
                 writer.flush()
             if done_it % checkpoint_every == 0 or done_it == n_iterations:
                 checkpoint.save(run_dir / "checkpoints", step, state)
@@ -162,7 +163,40 @@ def run(cfg: Any) -> Path:
                       f"eval return {last_eval:,.1f}  ETA {eta:,.0f} s", flush=True)
     if writer is not None:
         writer.close()
+    _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
+
+
+def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
+    """Eval return (mean, min–max band) against env steps and wall-clock, from the whole CSV."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import matplotlib.ticker
+    except ImportError:
+        print("matplotlib is not installed: no learning-curve PNG", flush=True)
+        return
+    rows = [r for r in csv.DictReader(csv_path.open()) if r.get("eval_return_mean") not in (None, "", "nan")]
+    if not rows:
+        return
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    wall = np.array([float(r["wall_s"]) for r in rows])
+    mean, low, high = (np.array([float(r[k]) for r in rows]) for k in
+                       ("eval_return_mean", "eval_return_min", "eval_return_max"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, x, label in ((axes[0], steps, "env steps"), (axes[1], wall, "wall-clock s (this process)")):
+        ax.plot(x, mean, marker="o")
+        ax.fill_between(x, low, high, alpha=0.25)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())
+        ax.set_xlabel(label)
+        ax.set_ylabel("eval return")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{cfg['algo']['name']} on {cfg['env']['name']}, seed {cfg.get('seed', 0)}")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
 
 
 def trainer_obs_size(cfg: dict) -> int:
