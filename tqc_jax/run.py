@@ -35,7 +35,7 @@ class NonFiniteError(RuntimeError):
 
 
 def build(cfg: Any):
-    """(trainer, train config, agent) from a resolved Hydra/OmegaConf config (or a plain dict)."""
+    """(trainer, train config, training env) from a resolved Hydra/OmegaConf config (or a plain dict)."""
     cfg = _as_dict(cfg)
     algo = dict(cfg["algo"])
     name = algo.pop("name")
@@ -57,7 +57,7 @@ def build(cfg: Any):
     eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"])
-    return trainer, train_cfg, agent
+    return trainer, train_cfg, env
 
 
 def _as_dict(cfg: Any) -> dict:
@@ -114,8 +114,8 @@ def run(cfg: Any) -> Path:
     run_dir = Path(resume or cfg.get("run_dir") or
                    f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    trainer, train_cfg, agent = build(cfg)
-    _check_buffer_fits(train_cfg, trainer_obs_size(cfg), trainer_action_size(cfg))
+    trainer, train_cfg, env = build(cfg)
+    _check_buffer_fits(train_cfg, env.observation_size, env.action_size)
     if not resume:
         _write_config(run_dir / "config.yaml", cfg)
 
@@ -134,7 +134,7 @@ def run(cfg: Any) -> Path:
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
     print(f"run_dir {run_dir}: {n_iterations} iterations of {per_iteration} env steps, "
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
-    t0, last_eval, rows = time.time(), float("nan"), []
+    t0, last_eval = time.time(), float("nan")
     eval_key = jax.random.key(train_cfg.seed + 1)
     for it in range(start_iteration, n_iterations):
         state, metrics = trainer.iteration(state)
@@ -147,7 +147,6 @@ def run(cfg: Any) -> Path:
                 k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
                 row.update(_scalars(trainer.evaluate(state.agent, state.obs_stats, k)))
                 last_eval = row["eval_return_mean"]
-            rows.append(row)
             _append_csv(csv_path, row)
             if writer is not None:
                 for k, v in row.items():
@@ -197,14 +196,6 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
-
-
-def trainer_obs_size(cfg: dict) -> int:
-    return envs.make_single(cfg["env"]["name"], cfg["env"].get("backend")).observation_size
-
-
-def trainer_action_size(cfg: dict) -> int:
-    return envs.make_single(cfg["env"]["name"], cfg["env"].get("backend")).action_size
 
 
 def _write_config(path: Path, cfg: dict) -> None:
