@@ -3,6 +3,7 @@ defaults:          # later entries win: an env's preset overrides the algorithm'
   - _self_
   - algo: tqc
   - env: pendulum
+  - override hydra/job_logging: stdout   # no log file in the working directory
 
 seed: 0
 run_dir: null            # default: runs/<env>_<algo>_<date-time>
