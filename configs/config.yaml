@@ -11,6 +11,7 @@ resume: null             # a run directory: continue its latest checkpoint
 eval_every: 10000        # env steps
 eval_envs: 16
 checkpoint_every: 50000  # env steps; also at the end
+checkpoint_buffer: true  # false: checkpoints leave the replay buffer out (smaller; a resume then refills it)
 progress: true
 
 total_env_steps: 100000

@@ -123,3 +123,17 @@ def test_brax_html_render(tmp_path):
     html = Path(result["render"]).read_text()
     assert html.startswith("<!DOCTYPE html>") and "Brax visualizer" in html and "var system" in html
     assert len(html) > 2000  # the compressed system and trajectory are embedded
+
+
+def test_checkpoints_without_the_buffer_resume_and_load(tmp_path):
+    first = run(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false", "total_env_steps=512"))
+    step, path = checkpoint.latest(first / "checkpoints")
+    assert step == 512
+    with_buffer = run(tiny_cfg(tmp_path / "wb", "total_env_steps=512"))
+    size = lambda d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file())  # noqa: E731
+    assert size(first / "checkpoints") < size(with_buffer / "checkpoints")
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false"), resolve=True)
+    cfg["resume"] = str(first)
+    run(cfg)  # continues to 1024 with an empty buffer
+    assert checkpoint.latest(first / "checkpoints")[0] == 1024
+    assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)

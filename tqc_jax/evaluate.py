@@ -21,7 +21,7 @@ from tqc_jax import checkpoint
 def _load(run_dir: Path, num_envs: int):
     from omegaconf import OmegaConf
 
-    from tqc_jax.run import build
+    from tqc_jax.run import build, restore_state
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = num_envs
@@ -29,7 +29,7 @@ def _load(run_dir: Path, num_envs: int):
     found = checkpoint.latest(run_dir / "checkpoints")
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
-    state = checkpoint.restore(found[1], trainer.init(jax.random.key(train_cfg.seed)))
+    state = restore_state(found[1], trainer.init(jax.random.key(train_cfg.seed)), cfg)
     return cfg, trainer, state, found[0]
 
 

@@ -124,7 +124,7 @@ def run(cfg: Any) -> Path:
         found = checkpoint.latest(run_dir / "checkpoints")
         if found is None:
             raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
-        state = checkpoint.restore(found[1], state)
+        state = restore_state(found[1], state, cfg)
     writer = _tensorboard(run_dir / "tb")
     csv_path = run_dir / "metrics.csv"
     per_iteration = train_cfg.env_steps_per_iteration
@@ -154,7 +154,7 @@ def run(cfg: Any) -> Path:
                         writer.add_scalar(k, v, step)
                 writer.flush()
             if done_it % checkpoint_every == 0 or done_it == n_iterations:
-                checkpoint.save(run_dir / "checkpoints", step, state)
+                save_state(run_dir / "checkpoints", step, state, cfg)
             if cfg.get("progress", True):
                 rate = (step - start_iteration * per_iteration) / max(time.time() - t0, 1e-9)
                 eta = (train_cfg.total_env_steps - step) / max(rate, 1e-9)
@@ -198,6 +198,18 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
     plt.close(fig)
 
 
+def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
+    """A checkpoint of the whole training state; without the replay buffer if checkpoint_buffer=false."""
+    return checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
+
+
+def restore_state(path: Path, template: Any, cfg: dict) -> Any:
+    """The inverse of `save_state`; a run saved without its buffer resumes with the template's empty one."""
+    if cfg.get("checkpoint_buffer", True):
+        return checkpoint.restore(path, template)
+    return checkpoint.restore(path, template._replace(buffer=None))._replace(buffer=template.buffer)
+
+
 def _write_config(path: Path, cfg: dict) -> None:
     from omegaconf import OmegaConf
 
@@ -231,7 +243,7 @@ def load_policy(run_dir: str | Path):
     found = checkpoint.latest(run_dir / "checkpoints")
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
-    state = checkpoint.restore(found[1], trainer.init(jax.random.key(train_cfg.seed)))
+    state = restore_state(found[1], trainer.init(jax.random.key(train_cfg.seed)), cfg)
     actor_params, stats = state.agent.actor_params, state.obs_stats
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
