@@ -136,9 +136,12 @@ def run(cfg: Any) -> Path:
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
     t0, last_eval = time.time(), float("nan")
     eval_key = jax.random.key(train_cfg.seed + 1)
+    progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
     for it in range(start_iteration, n_iterations):
         state, metrics = trainer.iteration(state)
         done_it = it + 1
+        if progress is not None and progress.due():  # one small device sync a second at most
+            progress.show(int(state.env_steps), last_eval)
         if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
             step = int(state.env_steps)
             row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
@@ -155,15 +158,40 @@ def run(cfg: Any) -> Path:
                 writer.flush()
             if done_it % checkpoint_every == 0 or done_it == n_iterations:
                 save_state(run_dir / "checkpoints", step, state, cfg)
-            if cfg.get("progress", True):
-                rate = (step - start_iteration * per_iteration) / max(time.time() - t0, 1e-9)
-                eta = (train_cfg.total_env_steps - step) / max(rate, 1e-9)
-                print(f"[{step:>10,d}/{train_cfg.total_env_steps:,d}] {rate:,.0f} steps/s  "
-                      f"eval return {last_eval:,.1f}  ETA {eta:,.0f} s", flush=True)
+            if progress is not None:
+                progress.show(step, last_eval, newline=True)
     if writer is not None:
         writer.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
+
+
+class _Progress:
+    """A console progress bar: steps, steps/s, latest eval return, ETA. Redrawn in place on a terminal;
+    elsewhere (logs, CI) one line at each logging point."""
+
+    def __init__(self, total: int, start: int, width: int = 24):
+        self.total, self.start, self.width = total, start, width
+        self.t0 = self.last = time.time()
+        self.tty = sys.stdout.isatty()
+
+    def due(self) -> bool:
+        if not self.tty or time.time() - self.last < 1.0:
+            return False
+        self.last = time.time()
+        return True
+
+    def show(self, step: int, last_eval: float, newline: bool = False) -> None:
+        rate = (step - self.start) / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        filled = int(self.width * min(step / self.total, 1.0))
+        bar = "#" * filled + "-" * (self.width - filled)
+        text = (f"[{bar}] {step:>10,d}/{self.total:,d}  {rate:,.0f} steps/s  eval return {last_eval:,.1f}  "
+                f"ETA {eta:,.0f} s")
+        if self.tty:
+            print("\r" + text, end="\n" if newline else "", flush=True)
+        elif newline:
+            print(text, flush=True)
 
 
 def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
