@@ -47,6 +47,25 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     assert action.shape == (3, 1) and np.abs(np.asarray(action)).max() <= 1
 
 
+def test_cli_resume_uses_the_runs_own_config(tmp_path):
+    run_dir = tmp_path / "r"
+    small = [o for o in TINY if not o.startswith("total_env_steps")] + ["total_env_steps=256", "eval_every=256",
+                                                                         "checkpoint_every=256"]
+    first = subprocess.run([sys.executable, "-m", "tqc_jax.run", *small, f"run_dir={run_dir}"],
+                           capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert first.returncode == 0, first.stderr[-3000:]
+    # only the resume and a longer budget on the command line: env, sizes and networks come from the run
+    again = subprocess.run([sys.executable, "-m", "tqc_jax.run", f"resume={run_dir}", "total_env_steps=512"],
+                           capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert again.returncode == 0, again.stderr[-3000:]
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [256, 512]
+    with pytest.raises(ValueError, match="continues that run's own env"):
+        from tqc_jax.run import resume_config
+
+        resume_config(run_dir, ["env=ant"])
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)

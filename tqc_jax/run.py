@@ -282,9 +282,30 @@ def main() -> None:
     @hydra.main(config_path=str(Path(__file__).resolve().parents[1] / "configs"), config_name="config",
                 version_base=None)
     def _main(cfg) -> None:
+        if cfg.get("resume"):
+            from hydra.core.hydra_config import HydraConfig
+
+            cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
         run(cfg)
 
     _main()
+
+
+def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
+    """The run's own saved config, with the command line's `key=value` overrides on top (e.g. a larger
+    total_env_steps); choosing another env or algo group is refused, since the state would not fit."""
+    from omegaconf import OmegaConf
+
+    path = Path(run_dir) / "config.yaml"
+    if not path.exists():
+        raise ValueError(f"resume={str(run_dir)!r}: no config.yaml there; is it a run directory?")
+    rest = [o for o in overrides if not o.startswith("resume=")]
+    groups = [o for o in rest if o.split("=", 1)[0].lstrip("+~") in ("env", "algo")]
+    if groups:
+        raise ValueError(f"resume={str(run_dir)!r} continues that run's own env and algo; drop {groups}")
+    cfg = OmegaConf.merge(OmegaConf.load(path), OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    cfg.resume = str(run_dir)
+    return OmegaConf.to_container(cfg, resolve=True)
 
 
 if __name__ == "__main__":
