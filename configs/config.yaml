@@ -13,6 +13,7 @@ eval_envs: 16
 checkpoint_every: 50000  # env steps; also at the end
 checkpoint_buffer: true  # false: checkpoints leave the replay buffer out (smaller; a resume then refills it)
 progress: true
+compilation_cache: ~/.cache/tqc_jax/xla  # compiled programs kept across runs (seed sweeps, resumes); null: off
 
 total_env_steps: 100000
 num_envs: 128

@@ -24,13 +24,30 @@ def _where_done(done: jax.Array, if_done: Any, otherwise: Any) -> Any:
     return jax.tree.map(pick, if_done, otherwise)
 
 
+def _observation_size(env: Any) -> Any:
+    """Brax's `Env.observation_size` runs `reset` eagerly, op by op: about 5 s for ant on a CPU and
+    seconds on a GPU, at every call. The shape of an abstract trace (`jax.eval_shape`) is the same
+    number at the cost of one trace; other envs (and Brax's dict observations) answer themselves."""
+    import sys
+
+    brax_base = sys.modules.get("brax.envs.base")
+    if brax_base is None or getattr(type(env), "observation_size", None) is not brax_base.PipelineEnv.observation_size:
+        return env.observation_size
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    return obs.shape[-1] if isinstance(obs, jax.ShapeDtypeStruct) else env.observation_size
+
+
 class Wrapper:
     def __init__(self, env: Any):
         self.env = env
 
     @property
     def observation_size(self) -> int:
-        return self.env.observation_size
+        if isinstance(self.env, Wrapper):
+            return self.env.observation_size
+        if "_observation_size" not in self.__dict__:
+            self._observation_size = _observation_size(self.env)
+        return self._observation_size
 
     @property
     def action_size(self) -> int:

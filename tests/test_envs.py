@@ -127,6 +127,20 @@ def test_a_brax_env_builds_and_steps():
     _brax_builds_and_steps("inverted_pendulum", "positional")
 
 
+def test_brax_observation_size_comes_from_an_abstract_trace_not_an_eager_reset(monkeypatch):
+    env = envs.make("reacher", num_envs=2, backend="positional")
+    inner = env.unwrapped
+    eager = type(inner).observation_size.fget(inner)  # Brax's own answer: reset run op by op
+    traced = []
+    original = type(inner).reset
+    monkeypatch.setattr(type(inner), "reset",
+                        lambda self, rng: traced.append(isinstance(rng, jax.core.Tracer)) or original(self, rng))
+    assert env.observation_size == eager == env.reset(jax.random.key(0)).obs.shape[-1]
+    assert traced[0] is True  # the size came from jax.eval_shape
+    calls = len(traced)
+    assert env.observation_size == eager and len(traced) == calls  # and is kept
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", envs.BRAX_BACKENDS)
 @pytest.mark.parametrize("name", envs.BRAX_ENVS)

@@ -47,6 +47,23 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     assert action.shape == (3, 1) and np.abs(np.asarray(action)).max() <= 1
 
 
+def test_a_second_seed_loads_the_first_runs_compiled_programs(tmp_path):
+    cache = tmp_path / "xla"
+    runs = []
+    for seed in (0, 1):
+        run_dir = tmp_path / f"seed{seed}"
+        result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}", f"seed={seed}",
+                                 f"compilation_cache={cache}", "progress=false"],
+                                capture_output=True, text=True, timeout=600, cwd=REPO)
+        assert result.returncode == 0, result.stderr[-3000:]
+        runs.append(list(csv.DictReader((run_dir / "metrics.csv").open())))
+        if seed == 0:
+            written = sorted(p.name for p in cache.iterdir())
+            assert {"jit_init", "jit_iteration", "jit_evaluate"} <= {n.split("-")[0] for n in written}
+    assert sorted(p.name for p in cache.iterdir()) == written  # nothing compiled anew for seed 1
+    assert runs[0][-1]["critic_loss"] != runs[1][-1]["critic_loss"]  # and it did train, on its own seed
+
+
 def test_cli_resume_uses_the_runs_own_config(tmp_path):
     run_dir = tmp_path / "r"
     small = [o for o in TINY if not o.startswith("total_env_steps")] + ["total_env_steps=256", "eval_every=256",

@@ -117,6 +117,13 @@ def main(argv: list[str] | None = None) -> None:
     if unknown or "run_dir" not in args:
         raise SystemExit(f"usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0]"
                          f"{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
+    saved = Path(args["run_dir"]) / "config.yaml"
+    if saved.exists():  # the CLI, not the library function, shares the training run's compiled programs
+        from omegaconf import OmegaConf
+
+        from tqc_jax.run import use_compilation_cache
+
+        use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
     result = evaluate(args["run_dir"], int(args.get("episodes", 10)),
                       args.get("render", "false").lower() in ("1", "true", "yes"), int(args.get("seed", 0)))
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "

@@ -151,6 +151,25 @@ def _check_finite(step: int, metrics: dict[str, float], obs: Any) -> None:
         raise NonFiniteError(f"non-finite observation at env step {step}; the run stopped")
 
 
+def use_compilation_cache(path: str | None) -> None:
+    """Keep compiled XLA programs in `path` across processes (JAX's persistent compilation cache).
+
+    A seed sweep or a resume then compiles each program once: the programs take the seed and the
+    state as arguments, so runs that differ only in those load the first run's executables instead
+    of compiling again (tens of seconds per program on a GPU; see BENCHMARKS.md). `None` or ''
+    leaves JAX's own setting alone; so does a cache directory the caller already chose.
+    """
+    if not path or jax.config.jax_compilation_cache_dir:
+        return
+    path = os.path.expanduser(str(path))
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    import importlib.util
+
+    if importlib.util.find_spec("filelock"):  # JAX's size cap needs it (else: the cache does not work at all)
+        jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; least recently used go first
+
+
 def run(cfg: Any) -> Path:
     """Train as `cfg` says; return the run directory.
 
@@ -159,6 +178,7 @@ def run(cfg: Any) -> Path:
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
+    use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
     run_dir = Path(resume or cfg.get("run_dir") or
                    f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_{time.strftime('%Y%m%d-%H%M%S')}")
