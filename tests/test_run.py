@@ -228,3 +228,24 @@ def test_a_buffer_too_big_for_the_device_is_refused_at_start(tmp_path, monkeypat
 def test_a_buffer_too_big_for_host_memory_is_refused_on_cpu(tmp_path):
     with pytest.raises(ValueError, match=r"buffer_capacity=100000000000 needs 3600\.00 GB .*host memory"):
         run(tiny_cfg(tmp_path / "run", "buffer_capacity=100000000000"))
+
+
+@pytest.mark.parametrize("env_name, preset", [("ant", "C"), ("humanoid", "C"), ("hopper", "B")])
+def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
+    """configs/env/<env>.yaml says it is a preset of benchmarks/trainer_vs_brax.py: they must not drift apart."""
+    import importlib.util
+
+    from hydra import compose, initialize_config_dir
+
+    spec = importlib.util.spec_from_file_location("trainer_vs_brax", REPO / "benchmarks" / "trainer_vs_brax.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=[f"env={env_name}"])
+    chosen = bench.PRESETS[preset]
+    for key, value in chosen["train"].items():
+        assert cfg[key] == value, (env_name, key)
+    for key, value in chosen["algo"].items():
+        assert cfg.algo[key] == (list(value) if isinstance(value, tuple) else value), (env_name, key)
+    assert cfg.algo.n_dropped_per_critic == bench.D_PER_CRITIC[env_name]
+    assert cfg.algo.n_quantiles == 25 and cfg.algo.actor_hidden == [256, 256]

@@ -1,19 +1,26 @@
 # @package _global_
-# Brax ant. Starting defaults, not yet tuned (the trainer issue's benchmark tunes them); d from the TQC paper where it has one
+# Brax ant, tuned: preset C of benchmarks/trainer_vs_brax.py, the best of the four presets tried (H200,
+# 2026-12-13, 3 seeds: 3000 reached at 62-64 s, 4040-4955 by 70 s; Brax SAC 86 s, Brax PPO 85 s; BENCHMARKS.md).
+# N = 2 critics 2x256 (not the paper's 5 x 3x512); d = 2 per critic as the paper's ant.
 env:
   name: ant
   episode_length: 1000
   backend: positional
   action_repeat: 1
 total_env_steps: 5000000
-num_envs: 1024
-unroll_length: 8
-updates_per_step: 1.0
-batch_size: 8192
+num_envs: 512
+unroll_length: 1
+updates_per_step: 32
+batch_size: 2048
 buffer_capacity: 1000000
-warmup_steps: 32768
-learning_starts: 32768
+warmup_steps: 16384
+learning_starts: 16384
 algo:
+  n_critics: 2
+  critic_hidden: [256, 256]
+  actor_lr: 6.0e-4
+  critic_lr: 6.0e-4
+  alpha_lr: 6.0e-4
   n_dropped_per_critic: 2
 eval_every: 200000
 checkpoint_every: 1000000

@@ -1,19 +1,25 @@
 # @package _global_
-# Brax humanoid. Starting defaults, not yet tuned (the trainer issue's benchmark tunes them); d from the TQC paper where it has one
+# Brax humanoid. NOT tuned: the 70 s benchmark budget ended before humanoid learned (BENCHMARKS.md); this is
+# ant's tuned loop (preset C of benchmarks/trainer_vs_brax.py) as the starting point. d = 2 as the paper's humanoid.
 env:
   name: humanoid
   episode_length: 1000
   backend: positional
   action_repeat: 1
 total_env_steps: 5000000
-num_envs: 1024
-unroll_length: 8
-updates_per_step: 1.0
-batch_size: 8192
+num_envs: 512
+unroll_length: 1
+updates_per_step: 32
+batch_size: 2048
 buffer_capacity: 1000000
-warmup_steps: 32768
-learning_starts: 32768
+warmup_steps: 16384
+learning_starts: 16384
 algo:
+  n_critics: 2
+  critic_hidden: [256, 256]
+  actor_lr: 6.0e-4
+  critic_lr: 6.0e-4
+  alpha_lr: 6.0e-4
   n_dropped_per_critic: 2
 eval_every: 200000
 checkpoint_every: 1000000
