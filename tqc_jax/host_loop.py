@@ -123,7 +123,7 @@ class HostTrainer(NamedTuple):
     init: Callable[[jax.Array], HostState]
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
     first_action: Callable  # jitted (actor_params, stats, obs, key, random) -> action in [-1, 1]
-    step: Callable  # (carry, packed, key, random, learn, batch_size) -> (carry, action, metrics)
+    step: Callable  # (carry (agent, buffer, stats, key), packed, random, learn, batch_size) -> (carry, action, metrics)
     compiled_batch_sizes: Callable[[], list[int]]
     compiled_programs: Callable[[], dict[int, int]]  # batch size -> programs compiled for it (1 each)
     cfg: HostConfig
@@ -186,26 +186,27 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
             return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-        def step(carry, packed, key, random, learn_now):
-            """carry (agent, buffer, stats); packed (n, row_size + 1): the rows and the keep-mask column."""
-            agent_state, buffer_state, stats = carry
+        def step(carry, packed, random, learn_now):
+            """carry (agent, buffer, stats, key); packed (n, row_size + 1): the rows and the keep-mask column.
+            The key is split in here: an eager split on the host would be extra device ops every step."""
+            agent_state, buffer_state, stats, key = carry
             rows, mask = packed[:, :row_size], packed[:, row_size] > 0.5
             buffer_state = buffer.add_rows(buffer_state, rows, mask)
             stats = masked_stats_update(stats, rows[:, :obs_size], mask)
-            learn_key, act_key = jax.random.split(key)
+            key, learn_key, act_key = jax.random.split(key, 3)
             metrics_shape = jax.eval_shape(lambda: learn(agent_state, buffer_state, stats, learn_key)[1])
             agent_state, metrics = jax.lax.cond(
                 learn_now, lambda: learn(agent_state, buffer_state, stats, learn_key),
                 lambda: (agent_state, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), metrics_shape)))
             action = act(agent_state.actor_params, stats, rows[:, -obs_size:], act_key, random)  # the new obs
-            return (agent_state, buffer_state, stats), action, metrics
+            return (agent_state, buffer_state, stats, key), action, metrics
 
         return jax.jit(step, donate_argnums=0)
 
-    def step(carry, packed, key, random, learn_now, batch_size: int):
+    def step(carry, packed, random, learn_now, batch_size: int):
         if batch_size not in step_fns:
             step_fns[batch_size] = make_step(batch_size)
-        return step_fns[batch_size](carry, packed, key, random, learn_now)
+        return step_fns[batch_size](carry, packed, random, learn_now)
 
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(step_fns),
@@ -289,7 +290,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     key, act_key = jax.random.split(key)
     action = np.asarray(trainer.first_action(agent_state.actor_params, stats, jnp.asarray(obs), act_key,
                                              env_steps < hc.warmup_steps))
-    carry = (agent_state, buffer_state, stats)
+    carry = (agent_state, buffer_state, stats, key)
     packed = np.empty((hc.num_envs, trainer.row_size + 1), np.float32)
     while env_steps < hc.total_env_steps:
         step = env.step(action)
@@ -303,9 +304,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         learn_now = ready and credit >= hc.updates_per_call
         if learn_now:
             credit -= hc.updates_per_call
-        key, step_key = jax.random.split(key)
-        carry, action_dev, step_metrics = trainer.step(carry, packed, step_key, env_steps < hc.warmup_steps,
-                                                       learn_now, batch_size)
+        carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
+                                                       batch_size)
         if learn_now:
             updates += hc.updates_per_call
             metrics = step_metrics
@@ -317,7 +317,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                         "wall_s": time.time() - t0})
         obs = step["next_obs"]
         action = np.asarray(action_dev)  # the one device→host transfer of the step
-        agent_state, buffer_state, stats = carry
+        agent_state, buffer_state, stats, key = carry
         if progress is not None and progress.due():
             progress.show(env_steps, last_eval)
         stop = ((hc.max_episodes is not None and episodes >= hc.max_episodes)
@@ -338,7 +338,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                         writer.add_scalar(k_, v, env_steps)
                 writer.flush()
             if env_steps >= next_checkpoint or finished:
-                agent_state, buffer_state, stats = carry
+                agent_state, buffer_state, stats, key = carry
                 state = HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
                                   jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
                                   jnp.asarray(credit, jnp.float32))
