@@ -189,7 +189,7 @@ def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     return task, preset, backend, seed
 
 
-def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool) -> dict:
+def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None) -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -197,8 +197,15 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool) -> di
     import envs
     from tqc_jax import buffer
     from tqc_jax.config import TQCConfig
+    from tqc_jax.run import use_compilation_cache
     from tqc_jax.tqc import make_tqc
     from tqc_jax.train import TrainConfig, make_trainer
+
+    cache_entries = None
+    if cache:  # a seed sweep's later runs: programs come from the persistent cache the earlier ones filled
+        use_compilation_cache(cache)
+        cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
+    t_import = time.perf_counter() - t0
 
     task, preset_name, backend, seed = _parse_spec(spec)
     preset = PRESETS[preset_name]
@@ -215,6 +222,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool) -> di
     eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length)
+    t_envs = time.perf_counter() - t0 - t_import
     state = trainer.init(jax.random.key(seed))
     jax.block_until_ready(state)
     t_built = time.perf_counter() - t0
@@ -280,7 +288,9 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool) -> di
         name=f"ours_{task}_{preset_name}_{backend}_s{seed}", impl="tqc_jax", task=task, preset=preset_name,
         backend=backend, seed=seed, train_cfg=train_kw, algo_cfg={k: list(v) if isinstance(v, tuple) else v
                                                                    for k, v in algo_kw.items()},
-        replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, compile_s=compile_s,
+        replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,
+        envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
+        cache_entries_at_start=cache_entries, compile_s=compile_s,
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,
         env_steps_per_s_loop=steps / max(float(np.sum(env_iter_times)) + learn_wall, 1e-9),
@@ -355,12 +365,14 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--eval-every-s", type=float, default=5.0)
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--compilation-cache", default=None)
+    p.add_argument("--name", default=None)
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
             result = child_brax(a.what, a.quick, a.budget_s)
         elif a.kind == "ours":
-            result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick)
+            result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -368,7 +380,7 @@ def _child_main(argv: list[str]) -> None:
         traceback.print_exc()
         raise SystemExit(1)
     result.update(device=_device(), versions=_versions(), commit=_git_commit(), date=time.strftime("%Y-%m-%d"))
-    name = result["name"] if a.kind != "ours" else a.what.replace(":", "_")
+    name = result["name"] if a.kind != "ours" else (a.name or a.what.replace(":", "_"))
     result["file"] = name
     (a.out / f"{name}.json").write_text(json.dumps(result, indent=1))
 
@@ -386,8 +398,9 @@ def _best_by(curve: list[dict], t: float) -> float | None:
 
 
 def summary(results: list[dict]) -> str:
-    lines = ["| run | task | env steps | wall s | compile s | steps/s (loop) | env share | best ≤60 s | best ≤120 s | best | t(≥90% of brax best) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| run | task | env steps | wall s | first eval s | compile s | steps/s (loop) | env share | best ≤60 s | "
+             "best ≤120 s | best | t(≥90% of brax best) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     brax_best = {}
     for r in results:
         if r.get("impl", "").startswith("brax") and r["curve"]:
@@ -406,7 +419,7 @@ def summary(results: list[dict]) -> str:
 
         lines.append("| " + " | ".join([
             r.get("file", r["name"]), r["task"], f(last.get("env_steps")), f(last.get("wall_s"), "{:.0f}"),
-            f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
+            f(curve[0]["wall_s"] if curve else None, "{:.1f}"), f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
             f(r.get("env_share"), "{:.0%}"), f(_best_by(curve, 60)), f(_best_by(curve, 120)), f(best),
             f(hit, "{:.0f}"),
         ]) + " |")
@@ -462,6 +475,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--tasks", default="ant,humanoid")
     p.add_argument("--backends", default="positional,mjx")
     p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--compilation-cache", default=None,
+                   help="ours: JAX's persistent compilation cache directory for every run (a repeated spec "
+                        "then shows a seed sweep's later runs; its files are named SPEC_2, SPEC_3, ...)")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -473,10 +489,14 @@ def main(argv: list[str]) -> None:
             r = _run_child(["brax", name, "--budget-s", str(budget), *extra], a.out, name, timeout=budget + 120)
             results += [r] if r else []
     elif a.group == "ours":
+        seen: dict[str, int] = {}
+        cache = ["--compilation-cache", a.compilation_cache] if a.compilation_cache else []
         for spec in a.runs.split(","):
             _parse_spec(spec)
-            r = _run_child(["ours", spec, "--budget-s", str(a.budget_s), "--eval-every-s", str(a.eval_every_s), *extra],
-                           a.out, spec.replace(":", "_"), timeout=a.budget_s + 150)
+            seen[spec] = seen.get(spec, 0) + 1
+            name = spec.replace(":", "_") + (f"_{seen[spec]}" if seen[spec] > 1 else "")
+            r = _run_child(["ours", spec, "--budget-s", str(a.budget_s), "--eval-every-s", str(a.eval_every_s),
+                            "--name", name, *cache, *extra], a.out, name, timeout=a.budget_s + 150)
             results += [r] if r else []
     elif a.group == "probe":
         for task in a.tasks.split(","):
