@@ -1,6 +1,7 @@
 """The CLI and the run directory: files written, resume, NaN faults keep the last good checkpoint."""
 
 import csv
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -49,18 +50,22 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
 
 def test_a_second_seed_loads_the_first_runs_compiled_programs(tmp_path):
     cache = tmp_path / "xla"
+    entries = lambda: sorted(p.name for p in cache.glob("*-cache"))  # noqa: E731 (not .lockfile, *-atime)
+    # JAX caches only programs that took >= 1 s to compile; at 0 every program counts, so the
+    # check below does not hang on how fast this machine compiles
+    env = dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     runs = []
     for seed in (0, 1):
         run_dir = tmp_path / f"seed{seed}"
         result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}", f"seed={seed}",
                                  f"compilation_cache={cache}", "progress=false"],
-                                capture_output=True, text=True, timeout=600, cwd=REPO)
+                                capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
         assert result.returncode == 0, result.stderr[-3000:]
         runs.append(list(csv.DictReader((run_dir / "metrics.csv").open())))
         if seed == 0:
-            written = sorted(p.name for p in cache.iterdir())
+            written = entries()
             assert {"jit_init", "jit_iteration", "jit_evaluate"} <= {n.split("-")[0] for n in written}
-    assert sorted(p.name for p in cache.iterdir()) == written  # nothing compiled anew for seed 1
+    assert entries() == written  # nothing compiled anew for seed 1
     assert runs[0][-1]["critic_loss"] != runs[1][-1]["critic_loss"]  # and it did train, on its own seed
 
 
@@ -196,8 +201,15 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path):
     step, path = checkpoint.latest(first / "checkpoints")
     assert step == 512
     with_buffer = run(tiny_cfg(tmp_path / "wb", "total_env_steps=512"))
-    size = lambda d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file())  # noqa: E731
-    assert size(first / "checkpoints") < size(with_buffer / "checkpoints")
+    # what each checkpoint holds (byte sizes of compressed checkpoints are not a reliable witness)
+    from tqc_jax.run import build
+
+    trainer, train_cfg, _ = build(OmegaConf.to_container(tiny_cfg(tmp_path / "x"), resolve=True))
+    template = trainer.init(jax.random.key(train_cfg.seed))
+    full = checkpoint.restore(checkpoint.latest(with_buffer / "checkpoints")[1], template)
+    assert int(full.buffer.size) == 512 and np.abs(np.asarray(full.buffer.data[:512])).sum() > 0
+    with pytest.raises(ValueError, match="does not match the template|holds"):
+        checkpoint.restore(path, template)  # the buffer's arrays are not in it
     cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false"), resolve=True)
     cfg["resume"] = str(first)
     run(cfg)  # continues to 1024 with an empty buffer
