@@ -1,6 +1,8 @@
 # @package _global_
 # 6-DOF BlueROV2-Heavy-like vehicle (envs/auv.py): reach and hold a random pose from 8 thruster commands.
-# Starting defaults, not yet tuned (the AUV issue's benchmark tunes them); d from the TQC paper.
+# NOT tuned. The trainer settings are the loop that was checked to learn on a CPU (BENCHMARKS.md, AUV smoke
+# run: one seed, 200k steps, eval return -730 -> about -100, not yet holding the pose), with a GPU-sized budget;
+# N = 2 critics 2x256 as the tuned Brax presets; d = 2 per critic.
 # env.reward=energy (tracking − env.energy_weight · power / power_ref) or env.reward=power_budget
 # (env.power_budget W); any other AUV(...) keyword or AUVParams field works too (env.max_distance=1.0, env.mass=14.0)
 env:
@@ -9,15 +11,20 @@ env:
   backend: null          # pure JAX
   action_repeat: 1
   reward: tracking       # tracking | energy | power_budget
-total_env_steps: 10000000
-num_envs: 1024
-unroll_length: 4
-updates_per_step: 1.0
-batch_size: 4096
+total_env_steps: 5000000
+num_envs: 256
+unroll_length: 1
+updates_per_step: 16
+batch_size: 512
 buffer_capacity: 1000000
-warmup_steps: 102400
-learning_starts: 102400
+warmup_steps: 8192
+learning_starts: 8192
 algo:
+  n_critics: 2
+  critic_hidden: [256, 256]
+  actor_lr: 6.0e-4
+  critic_lr: 6.0e-4
+  alpha_lr: 6.0e-4
   n_dropped_per_critic: 2
-eval_every: 500000
+eval_every: 256000
 checkpoint_every: 2000000
