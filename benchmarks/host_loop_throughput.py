@@ -6,7 +6,9 @@ transition, one gradient update per env step), in its steady state: each library
 the timed part / its wall time. Same networks for all: actor 2x256, M = 25 atoms, d = 2 per critic;
 (a) N = 5 critics 3x512 (the paper), (b) N = 2 critics 2x256. Batch 256, learning from step 256.
 SBX 0.28 builds two critics whatever `n_critics` says (see BENCHMARKS.md), so (a) there is not the
-same network. With `--envs 16` our loop also reports env steps/s at 16 envs (utd 1: 16 updates per
+same network. Our rows also split the loop's wall time (its last logging span, evaluation left out)
+into the host simulators, handing the jitted step to the device (dispatch) and waiting for the
+action to come back (wait: the device's work and the transfer). With `--envs 16` our loop also reports env steps/s at 16 envs (utd 1: 16 updates per
 vector step). Each library runs in its own child process.
 
     python benchmarks/host_loop_throughput.py --out $OUT              # GPU machine, about 4 minutes
@@ -53,8 +55,11 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path) -> dic
     evals = [r for r in rows if r.get("eval_return_mean") not in (None, "") and int(r["env_steps"]) > int(first["env_steps"])]
     dsteps = int(last["env_steps"]) - int(first["env_steps"])
     dupd = int(last["updates"]) - int(first["updates"])
+    # the host loop's own split of its last logging span: host simulators / dispatch / wait for the action
+    shares = {k: float(last[k]) for k in ("env_share", "dispatch_share", "wait_share") if last.get(k) not in (None, "")}
     return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, updates_per_s=dupd / dt,
-                env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals))
+                env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals),
+                **shares)
 
 
 def child_peer(lib: str, cfg: str, warm: int, steps: int) -> dict:
@@ -131,10 +136,13 @@ def main(argv: list[str]) -> None:
             results.append(json.loads(path.read_text()))
         else:
             print(f"{lib} {cfg} {n}: failed (rc {rc})", flush=True)
-    lines = ["| impl | cfg | envs | updates/s | env steps/s | timed s |", "|---|---|---|---|---|---|"]
+    lines = ["| impl | cfg | envs | updates/s | env steps/s | timed s | host env / dispatch / wait |",
+             "|---|---|---|---|---|---|---|"]
     for r in results:
+        split = (" / ".join(f"{r[k]:.0%}" for k in ("env_share", "dispatch_share", "wait_share"))
+                 if "wait_share" in r else "–")
         lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r['updates_per_s']:,.0f} | "
-                     f"{r['env_steps_per_s']:,.0f} | {r['timed_s']:.1f} |")
+                     f"{r['env_steps_per_s']:,.0f} | {r['timed_s']:.1f} | {split} |")
     by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results}
     for cfg in a.configs.split(","):
         ours = by.get(("tqc_jax", cfg, 1))

@@ -261,3 +261,15 @@ def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
         assert cfg.algo[key] == (list(value) if isinstance(value, tuple) else value), (env_name, key)
     assert cfg.algo.n_dropped_per_critic == bench.D_PER_CRITIC[env_name]
     assert cfg.algo.n_quantiles == 25 and cfg.algo.actor_hidden == [256, 256]
+
+
+def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
+    """A checkpoint-only row comes first (no eval columns yet); the eval row after it adds them."""
+    run_dir = run(tiny_cfg(tmp_path / "r", "total_env_steps=512", "checkpoint_every=256", "eval_every=512"))
+    with (run_dir / "metrics.csv").open() as f:
+        lines = [line.rstrip("\n").split(",") for line in f]
+    assert all(len(line) == len(lines[0]) for line in lines)  # one header, every row the same width
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [256, 512]
+    assert rows[0]["eval_return_mean"] == "" and float(rows[1]["eval_return_mean"]) < 0  # pendulum returns are < 0
+    assert np.isfinite(float(rows[1]["critic_loss"]))

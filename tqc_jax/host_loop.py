@@ -292,9 +292,16 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                              env_steps < hc.warmup_steps))
     carry = (agent_state, buffer_state, stats, key)
     packed = np.empty((hc.num_envs, trainer.row_size + 1), np.float32)
+    # where a vector step's wall time goes, summed since the last metrics row (written there as shares):
+    # the host simulators, handing the jitted step to the device, and waiting for the action back
+    phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
+    t_row = time.perf_counter()
     while env_steps < hc.total_env_steps:
+        t_a = time.perf_counter()
         step = env.step(action)
         fill_packed(packed, obs, action, step, hc.reward_scale)
+        t_b = time.perf_counter()
+        phase["t_env"] += t_b - t_a
         stored = int(step["valid"].sum())
         env_steps += stored
         batch_size = hc.batch_size_at(updates)
@@ -304,8 +311,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         learn_now = ready and credit >= hc.updates_per_call
         if learn_now:
             credit -= hc.updates_per_call
+        t_b = time.perf_counter()
         carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
                                                        batch_size)
+        phase["t_dispatch"] += time.perf_counter() - t_b
         if learn_now:
             updates += hc.updates_per_call
             metrics = step_metrics
@@ -316,7 +325,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                         "length": int(length), "return_mean_last_10": float(np.mean(recent)),
                                         "wall_s": time.time() - t0})
         obs = step["next_obs"]
+        t_b = time.perf_counter()
         action = np.asarray(action_dev)  # the one device→host transfer of the step
+        phase["t_wait"] += time.perf_counter() - t_b
         agent_state, buffer_state, stats, key = carry
         if progress is not None and progress.due():
             progress.show(env_steps, last_eval)
@@ -326,6 +337,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         if env_steps >= next_eval or env_steps >= next_checkpoint or finished:
             row = {**_scalars(metrics), "env_steps": env_steps, "updates": updates, "episodes": episodes,
                    "batch_size": hc.batch_size_at(updates), "wall_s": time.time() - t0}
+            span = max(time.perf_counter() - t_row, 1e-9)
+            row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
+            phase = dict.fromkeys(phase, 0.0)
             _check_finite(env_steps, row, obs)
             if env_steps >= next_eval or finished:
                 row.update(evaluate(trainer, eval_env, agent_state, stats, eval_seed + env_steps))
@@ -346,6 +360,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
             if progress is not None:
                 progress.show(env_steps, last_eval, newline=True)
+            t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
         if stop:
             print(f"stopped at {episodes} episodes, {env_steps} env steps: "
                   + ("max_episodes reached" if hc.max_episodes is not None and episodes >= hc.max_episodes

@@ -316,12 +316,28 @@ def _write_config(path: Path, cfg: dict) -> None:
 
 
 def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
+    """Append `row` under the file's header. A row with columns the header lacks (the first eval after
+    checkpoint-only rows, a run resumed by a newer version) rewrites the file with the wider header,
+    so every line keeps the same columns; absent values are empty."""
+    fields: list[str] = []
+    if path.exists():
+        with path.open(newline="") as f:
+            fields = next(csv.reader(f), [])
+    missing = [k for k in row if k not in fields]
+    if missing and fields:
+        with path.open(newline="") as f:
+            old_rows = list(csv.DictReader(f))
+        fields = fields + missing
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
             writer.writeheader()
-        writer.writerow(row)
+            writer.writerows(old_rows)
+    elif missing:
+        fields = list(row)
+        with path.open("w", newline="") as f:
+            csv.DictWriter(f, fieldnames=fields).writeheader()
+    with path.open("a", newline="") as f:
+        csv.DictWriter(f, fieldnames=fields).writerow(row)
 
 
 def _tensorboard(path: Path):
