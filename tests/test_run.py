@@ -88,6 +88,14 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path):
         resume_config(run_dir, ["env=ant"])
 
 
+def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
+    run_dir = run(tiny_cfg(tmp_path / "r", "total_env_steps=256", "eval_every=256", "checkpoint_every=256"))
+    before = (run_dir / "metrics.csv").read_text()
+    with pytest.raises(ValueError, match=r"run_dir=.* already holds a run .*resume="):
+        run(tiny_cfg(run_dir, "total_env_steps=256"))
+    assert (run_dir / "metrics.csv").read_text() == before  # nothing appended, nothing overwritten
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)
