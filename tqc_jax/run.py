@@ -166,7 +166,7 @@ def use_compilation_cache(path: str | None) -> None:
     jax.config.update("jax_compilation_cache_dir", path)
     import importlib.util
 
-    if importlib.util.find_spec("filelock"):  # JAX's size cap needs it (else: the cache does not work at all)
+    if importlib.util.find_spec("filelock"):  # a size cap without filelock would turn JAX's cache off
         jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; least recently used go first
 
 
@@ -331,10 +331,12 @@ def _append_csv(path: Path, row: dict) -> None:
         with path.open(newline="") as f:
             old_rows = list(csv.DictReader(f))
         fields = fields + missing
-        with path.open("w", newline="") as f:
+        tmp = path.with_name(path.name + ".tmp")  # a crash mid-rewrite leaves the old file whole
+        with tmp.open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=fields)
             writer.writeheader()
             writer.writerows(old_rows)
+        os.replace(tmp, path)
     elif missing:
         fields = list(row)
         with path.open("w", newline="") as f:
