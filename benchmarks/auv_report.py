@@ -39,7 +39,9 @@ def _env_kwargs(run_dir: Path | None) -> dict:
     env_cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)["env"]
     if env_cfg["name"] != "auv":
         raise SystemExit(f"{run_dir} trained env={env_cfg['name']}, not auv")
-    return {k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat", "reward")}
+    from tqc_jax.run import env_options
+
+    return {k: v for k, v in env_options(env_cfg).items() if k != "reward"}
 
 
 def main(argv: list[str]) -> None:

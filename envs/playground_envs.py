@@ -58,18 +58,6 @@ def _strong(tree: Any) -> Any:
     return jax.tree.map(one, tree)
 
 
-def _pack(data: Any) -> Any:
-    """The mjx Data with its zero-size arrays (no mocap bodies, no tendons, ...) set to None: orbax refuses to
-    checkpoint zero-size arrays, and the training state, env state included, is checkpointed whole."""
-    return jax.tree.map(lambda x: None if x.size == 0 else x, data)
-
-
-def _unpack(template: Any, data: Any) -> Any:
-    """The inverse of `_pack`: zeros of the template's (unbatched) shapes where `_pack` left None."""
-    return jax.tree.map(lambda t, x: jnp.zeros(t.shape, t.dtype) if x is None and t is not None else x,
-                        template, data, is_leaf=lambda x: x is None)
-
-
 def _check_task(task: Any) -> str:
     mp = _playground()
     valid = dm_control_suite_tasks()
@@ -89,8 +77,8 @@ def _check_task(task: Any) -> str:
 class PlaygroundEnv:
     """One (unbatched) Playground env behind our `Env` interface.
 
-    `pipeline_state` is the mjx Data, its zero-size fields set to None (see `_pack`); `unwrapped` is the
-    Playground env.
+    `pipeline_state` is the mjx Data (its zero-size fields, which orbax refuses, are left out of checkpoints
+    by `tqc_jax.checkpoint` like every env's); `unwrapped` is the Playground env.
     """
 
     def __init__(self, task: str | None = None, config_overrides: Mapping[str, Any] | None = None):
@@ -100,7 +88,7 @@ class PlaygroundEnv:
         self.env = mp.registry.load(self.task, config_overrides=overrides)
         self._state_cls = mp.State
         first = jax.eval_shape(self.env.reset, jax.random.key(0))
-        self._data_template, obs = first.data, first.obs
+        obs = first.obs
         if isinstance(obs, Mapping) or obs.ndim != 1:
             shapes = jax.tree.map(lambda x: x.shape, obs)
             raise ValueError(f"env.task={self.task!r} returns observations {shapes}; only a flat vector is supported "
@@ -130,13 +118,12 @@ class PlaygroundEnv:
 
     def reset(self, rng: jax.Array) -> EnvState:
         s = self.env.reset(rng)
-        return EnvState(_pack(_strong(s.data)), _strong(s.obs), jnp.asarray(s.reward, jnp.float32),
+        return EnvState(_strong(s.data), _strong(s.obs), jnp.asarray(s.reward, jnp.float32),
                         jnp.asarray(s.done, jnp.float32), _strong(dict(s.metrics)), _strong(dict(s.info)))
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
-        data = _unpack(self._data_template, state.pipeline_state)
         # dict copies: Playground's reward functions write their terms into the metrics dict in place
-        s = self.env.step(self._state_cls(data, state.obs, state.reward, state.done, dict(state.metrics),
+        s = self.env.step(self._state_cls(state.pipeline_state, state.obs, state.reward, state.done, dict(state.metrics),
                                           dict(state.info)), action)
         done = jnp.asarray(s.done, jnp.float32)
 
@@ -144,7 +131,7 @@ class PlaygroundEnv:
             return jnp.where(done > 0, jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), x)
 
         info = {**state.info, **s.info}  # our wrappers' keys (steps, truncation) survive a fresh info dict
-        return state.replace(pipeline_state=_pack(_strong(s.data)), obs=_strong(finite(s.obs)),
+        return state.replace(pipeline_state=_strong(s.data), obs=_strong(finite(s.obs)),
                              reward=jnp.asarray(finite(s.reward), jnp.float32), done=done,
                              metrics=_strong(dict(s.metrics)), info=_strong(info))
 

@@ -41,7 +41,7 @@ def test_a_dm_control_suite_env_builds_and_steps(cartpole):
 
 
 def test_the_env_state_checkpoints_and_restores(cartpole, tmp_path):
-    """The mjx Data has zero-size arrays (no mocap bodies, ...), which orbax refuses: the adapter drops them."""
+    """The mjx Data has zero-size arrays (no mocap bodies, ...), which orbax refuses: checkpoint.save drops them."""
     env, reset, step = cartpole
     state = step(reset(jax.random.key(2)), jnp.ones((2, 1)))
     path = checkpoint.save(tmp_path, 1, state)
@@ -85,9 +85,9 @@ def test_a_nan_termination_is_zeroed():
     import mujoco_playground
 
     from envs.core import EnvState
-    from envs.playground_envs import _pack
 
     env = envs.make_single("playground", task=CHEAP)
+    data = jax.tree.map(jnp.zeros_like, env.reset(jax.random.key(0)).pipeline_state)
 
     class NaNPhysics:  # the playground env's step, past the blow-up
         def step(self, s, action):
@@ -95,8 +95,7 @@ def test_a_nan_termination_is_zeroed():
 
     assert isinstance(env.env, mujoco_playground.MjxEnv)
     env.env = NaNPhysics()
-    data = jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype), env._data_template)
-    state = EnvState(_pack(data), jnp.ones(5), jnp.zeros(()), jnp.zeros(()), {}, {"steps": jnp.zeros(())})
+    state = EnvState(data, jnp.ones(5), jnp.zeros(()), jnp.zeros(()), {}, {"steps": jnp.zeros(())})
     out = env.step(state, jnp.zeros(1))
     assert float(out.done) == 1.0 and float(out.reward) == 0.0 and "steps" in out.info
     np.testing.assert_array_equal(out.obs, np.zeros(5))

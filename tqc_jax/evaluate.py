@@ -63,8 +63,9 @@ def _render(run_dir: Path, cfg: dict, trainer, state, seed: int) -> str | None:
     if gym_envs.is_gym(env_cfg["name"]):
         print(f"render: env={env_cfg['name']} is a gymnasium env; no Brax viewer or video", flush=True)
         return None
-    extra = {k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat")}
-    env = envs.make_single(env_cfg["name"], env_cfg.get("backend"), **extra)  # e.g. playground's task
+    from tqc_jax.run import env_options
+
+    env = envs.make_single(env_cfg["name"], env_cfg.get("backend"), **env_options(env_cfg))  # e.g. playground's task
     if not hasattr(env, "sys"):
         print(f"render: env={env_cfg['name']} is not a Brax system; no HTML viewer", flush=True)
         return None

@@ -59,12 +59,18 @@ def build(cfg: Any):
     train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
     env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
                   action_repeat=env_cfg.get("action_repeat", 1),
-                  **{k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat")})
+                  **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"])
     return trainer, train_cfg, env
+
+
+def env_options(env_cfg: dict) -> dict:
+    """The `env` group's keys for the environment itself (Playground's task, the AUV's reward, ...): all
+    but the name and what our wrappers take (episode_length, backend, action_repeat)."""
+    return {k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat")}
 
 
 def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> None:
