@@ -3,6 +3,7 @@
 hyper-parameters for the env (hyperparams/tqc.yml), and the Hardcore's best 100-episode mean.
 
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --budget-s 100 --out $OUT     # ours, per seed
+    python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --parallel --budget-s 500 --out $OUT  # all at once
     python benchmarks/bipedal_walker.py sb3 --seeds 0 --budget-s 300 --out $OUT             # RL Zoo TQC
     python benchmarks/bipedal_walker.py hardcore --seeds 0 --budget-s 560 --envs 8 --out $OUT
     python benchmarks/bipedal_walker.py report DIR [DIR ...]                                 # the table
@@ -17,9 +18,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +74,7 @@ def run_ours(task: str, seed: int, budget: float, envs: int, out: Path, extra: l
                 cmd=" ".join(cmd[1:]))
 
 
-def child_sb3(seed: int, budget: float, out: Path) -> None:
+def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None:
     import gymnasium as gym
     import torch
     from sb3_contrib import TQC
@@ -88,7 +91,10 @@ def child_sb3(seed: int, budget: float, out: Path) -> None:
             solved = len(returns) >= 10 and np.mean(returns[-10:]) >= 300
             return not solved and time.perf_counter() - t0 < budget
 
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cpu":
+        torch.set_num_threads(2)
     model = TQC("MlpPolicy", env, seed=seed, device=device, verbose=0, **RL_ZOO_BIPEDAL)
     model.learn(500_000, callback=Stop())
     returns = list(env.get_episode_rewards())
@@ -130,23 +136,33 @@ def main(argv: list[str]) -> None:
     p.add_argument("--seeds", default="0")
     p.add_argument("--budget-s", type=float, default=100.0, help="wall-clock limit of each run")
     p.add_argument("--envs", type=int, default=1)
+    p.add_argument("--parallel", action="store_true", help="ours: run the seeds concurrently (one process each)")
+    p.add_argument("--device", default="auto", help="sb3: torch device (auto: cuda where available)")
     p.add_argument("--extra", default="", help="more key=value overrides for our runs, separated by ;")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in a.seeds.split(",")]
     if a.what == "_sb3":
-        return child_sb3(seeds[0], a.budget_s, a.out)
+        return child_sb3(seeds[0], a.budget_s, a.out, a.device)
     results = []
     if a.what in ("easy", "hardcore"):
-        for seed in seeds:
+        def one(seed: int) -> dict:
             r = run_ours(a.what, seed, a.budget_s, a.envs, a.out, [x for x in a.extra.split(";") if x])
+            r["concurrent_runs"] = len(seeds) if a.parallel else 1
             (a.out / f"ours_{a.what}_s{seed}.json").write_text(json.dumps(r, indent=1))
-            results.append(r)
-            print(report([r]).splitlines()[-1], flush=True)
+            print(report([r]).splitlines()[2], flush=True)
+            return r
+
+        if a.parallel:  # every seed at once, each its own process; the GPU is shared, so is wall-clock
+            os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+            with ThreadPoolExecutor(len(seeds)) as pool:
+                results = list(pool.map(one, seeds))
+        else:
+            results = [one(seed) for seed in seeds]
     elif a.what == "sb3":
         for seed in seeds:
             cmd = [sys.executable, __file__, "_sb3", "--seeds", str(seed), "--budget-s", str(a.budget_s),
-                   "--out", str(a.out)]
+                   "--out", str(a.out), "--device", a.device]
             subprocess.run(cmd, cwd=ROOT, timeout=a.budget_s + 120)
             path = a.out / f"sb3_easy_s{seed}.json"
             results += [json.loads(path.read_text())] if path.exists() else []
