@@ -28,7 +28,7 @@ from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
 from tqc_jax.tqc import make_tqc
-from tqc_jax.train import TrainConfig, make_trainer
+from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
 
 _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
 
@@ -196,7 +196,10 @@ def run(cfg: Any) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         _write_config(run_dir / "config.yaml", cfg)
-    state = trainer.init(jax.random.key(train_cfg.seed))
+    key = jax.random.key(train_cfg.seed)
+    if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
+        trainer = compile_concurrently(trainer, key)
+    state = trainer.init(key)
     if resume:
         found = checkpoint.latest(run_dir / "checkpoints")
         if found is None:

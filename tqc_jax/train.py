@@ -225,3 +225,42 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         evaluate=jax.jit(evaluate),
         policy=policy,
     )
+
+
+class _Compiled:
+    """An ahead-of-time compiled program that falls back to its `jax.jit` function for arguments of
+    other types than it was compiled for (a resume from a checkpoint written by another version,
+    say), so precompiling never changes what a call does."""
+
+    def __init__(self, jitted: Callable, compiled: Any):
+        self.jitted, self.compiled = jitted, compiled
+
+    def __call__(self, *args):
+        if self.compiled is not None:
+            try:
+                return self.compiled(*args)
+            except TypeError:  # the argument types differ: compile for them, as jit would
+                self.compiled = None
+        return self.jitted(*args)
+
+    def _cache_size(self) -> int:
+        return int(self.compiled is not None) + self.jitted._cache_size()
+
+
+def compile_concurrently(trainer: Trainer, key: jax.Array) -> Trainer:
+    """`trainer` with `init`, `iteration` and `evaluate` compiled ahead of time, the three at once.
+
+    XLA releases the GIL while it compiles, so the three programs compile in parallel threads: the
+    run starts after the slowest of them instead of after their sum, and the first evaluation does
+    not stop training to compile. The state's shapes come from `jax.eval_shape`, nothing runs.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    state = jax.eval_shape(trainer.init, key)
+    eval_key = jax.eval_shape(lambda k: jax.random.fold_in(k, 0), key)
+    jobs = dict(init=(key,), iteration=(state,), evaluate=(state.agent, state.obs_stats, eval_key))
+    with ThreadPoolExecutor(len(jobs)) as pool:
+        futures = {name: pool.submit(lambda f, a: f.lower(*a).compile(), getattr(trainer, name), args)
+                   for name, args in jobs.items()}
+        compiled = {name: _Compiled(getattr(trainer, name), f.result()) for name, f in futures.items()}
+    return trainer._replace(**compiled)
