@@ -11,7 +11,8 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          wall-clock budget. Every iteration is timed to its end (one scalar read per iteration),
          evaluation (128 envs, deterministic, 1000 steps, as Brax's evaluator) runs every
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
-         time of the iteration (AOT lower + compile), time of the first eval compile, env steps/s of
+         time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
+         `--sequential-compile` one after the other: the iteration's, then eval's), env steps/s of
          the whole loop, the mean iteration time before learning starts (env stepping, buffer write,
          normaliser: the "env" share) and after (env + learning), so
          env share = t_env_iteration / t_full_iteration.
@@ -189,7 +190,8 @@ def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     return task, preset, backend, seed
 
 
-def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None) -> dict:
+def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
+               concurrent_compile: bool = True) -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -199,7 +201,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     from tqc_jax.config import TQCConfig
     from tqc_jax.run import use_compilation_cache
     from tqc_jax.tqc import make_tqc
-    from tqc_jax.train import TrainConfig, make_trainer
+    from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
 
     cache_entries = None
     if cache:  # a seed sweep's later runs: programs come from the persistent cache the earlier ones filled
@@ -223,17 +225,25 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length)
     t_envs = time.perf_counter() - t0 - t_import
-    state = trainer.init(jax.random.key(seed))
-    jax.block_until_ready(state)
-    t_built = time.perf_counter() - t0
-
-    tc = time.perf_counter()
-    iteration = trainer.iteration.lower(state).compile()
-    compile_s = time.perf_counter() - tc
     eval_key = jax.random.key(10_000 + seed)
-    tc = time.perf_counter()
-    evaluate = trainer.evaluate.lower(state.agent, state.obs_stats, eval_key).compile()
-    eval_compile_s = time.perf_counter() - tc
+    if concurrent_compile:  # as `tqc_jax.run` does: init, iteration and evaluate compile at once
+        tc = time.perf_counter()
+        compiled = compile_concurrently(trainer, jax.random.key(seed))
+        compile_s, eval_compile_s = time.perf_counter() - tc, 0.0  # eval's compile is inside compile_s
+        state = compiled.init(jax.random.key(seed))
+        jax.block_until_ready(state)
+        iteration, evaluate = compiled.iteration, compiled.evaluate
+        t_built = time.perf_counter() - t0 - compile_s
+    else:  # one after the other (the H200 figures of 2026-12-13 were measured so)
+        state = trainer.init(jax.random.key(seed))
+        jax.block_until_ready(state)
+        t_built = time.perf_counter() - t0
+        tc = time.perf_counter()
+        iteration = trainer.iteration.lower(state).compile()
+        compile_s = time.perf_counter() - tc
+        tc = time.perf_counter()
+        evaluate = trainer.evaluate.lower(state.agent, state.obs_stats, eval_key).compile()
+        eval_compile_s = time.perf_counter() - tc
     memory = dict(jax.devices()[0].memory_stats() or {})
     example = (np.zeros(env.observation_size), np.zeros(env.action_size), np.zeros(()), np.zeros(()),
                np.zeros(env.observation_size))
@@ -290,6 +300,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
                                                                    for k, v in algo_kw.items()},
         replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
+        compile_mode="concurrent" if concurrent_compile else "sequential",
         cache_entries_at_start=cache_entries, compile_s=compile_s,
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,
@@ -367,12 +378,14 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--compilation-cache", default=None)
     p.add_argument("--name", default=None)
+    p.add_argument("--sequential-compile", action="store_true")
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
             result = child_brax(a.what, a.quick, a.budget_s)
         elif a.kind == "ours":
-            result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache)
+            result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache,
+                                concurrent_compile=not a.sequential_compile)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -478,6 +491,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--compilation-cache", default=None,
                    help="ours: JAX's persistent compilation cache directory for every run (a repeated spec "
                         "then shows a seed sweep's later runs; its files are named SPEC_2, SPEC_3, ...)")
+    p.add_argument("--sequential-compile", action="store_true",
+                   help="ours: compile init, the iteration and evaluate one after the other (before 1fb2885) "
+                        "instead of at once as tqc_jax.run does")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -491,6 +507,7 @@ def main(argv: list[str]) -> None:
     elif a.group == "ours":
         seen: dict[str, int] = {}
         cache = ["--compilation-cache", a.compilation_cache] if a.compilation_cache else []
+        cache += ["--sequential-compile"] if a.sequential_compile else []
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

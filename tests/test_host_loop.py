@@ -111,6 +111,7 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     assert trainer.cfg.batch_sizes == (8, 16, 32)
     assert trainer.compiled_batch_sizes() == [8, 16, 32]  # every size used, each compiled once:
     assert all(n == 1 for n in trainer.compiled_programs().values())
+    assert trainer.store_programs() == 1  # and the steps before the first batch: one program, no updates
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert int(rows[-1]["updates"]) >= 2 * 400 - 2 * 16  # utd 2 from the first stored batch (8 transitions)
     warm = np.array(Scripted.applied[:200])  # the training env's first 200 actions (eval runs later)

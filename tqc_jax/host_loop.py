@@ -124,10 +124,12 @@ class HostTrainer(NamedTuple):
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
     first_action: Callable  # jitted (actor_params, stats, obs, key, random) -> action in [-1, 1]
     step: Callable  # (carry (agent, buffer, stats, key), packed, random, learn, batch_size) -> (carry, action, metrics)
+    # compiled: one program per batch size that learns, one that only stores and acts (before learning)
     compiled_batch_sizes: Callable[[], list[int]]
     compiled_programs: Callable[[], dict[int, int]]  # batch size -> programs compiled for it (1 each)
     cfg: HostConfig
     row_size: int
+    store_programs: Callable[[], int] = lambda: 0  # programs compiled for the step without updates (1)
     evaluate: Callable | None = None  # (agent_state, stats, key) -> dict, set where the eval env is built
     eval_env: Any = None
 
@@ -178,15 +180,20 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     k = cfg.updates_per_call
     step_fns: dict[int, Callable] = {}
 
-    def make_step(batch_size: int) -> Callable:
-        def learn(agent_state, buffer_state, stats, key):
-            batches = buffer.sample(buffer_state, key, (k, batch_size))
-            normalize = normalizer(stats)
-            batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
-            agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
-            return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+    def learn(agent_state, buffer_state, stats, key, batch_size: int):
+        batches = buffer.sample(buffer_state, key, (k, batch_size))
+        normalize = normalizer(stats)
+        batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
+        agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
+        return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-        def step(carry, packed, random, learn_now):
+    def make_step(batch_size: int | None) -> Callable:
+        """The step with `k` updates at `batch_size`, or (None) the step without updates. Whether a
+        step learns is known on the host, so it picks the program: no `lax.cond` in the step, whose
+        predicate a GPU would copy to the host mid-step and whose branch it would launch kernel by
+        kernel instead of as one command buffer (CUDA graph)."""
+
+        def step(carry, packed, random):
             """carry (agent, buffer, stats, key); packed (n, row_size + 1): the rows and the keep-mask column.
             The key is split in here: an eager split on the host would be extra device ops every step."""
             agent_state, buffer_state, stats, key = carry
@@ -194,24 +201,27 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             buffer_state = buffer.add_rows(buffer_state, rows, mask)
             stats = masked_stats_update(stats, rows[:, :obs_size], mask)
             key, learn_key, act_key = jax.random.split(key, 3)
-            metrics_shape = jax.eval_shape(lambda: learn(agent_state, buffer_state, stats, learn_key)[1])
-            agent_state, metrics = jax.lax.cond(
-                learn_now, lambda: learn(agent_state, buffer_state, stats, learn_key),
-                lambda: (agent_state, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), metrics_shape)))
+            metrics = {}
+            if batch_size is not None:
+                agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
             action = act(agent_state.actor_params, stats, rows[:, -obs_size:], act_key, random)  # the new obs
             return (agent_state, buffer_state, stats, key), action, metrics
 
         return jax.jit(step, donate_argnums=0)
 
+    store_and_act = make_step(None)
+
     def step(carry, packed, random, learn_now, batch_size: int):
+        if not learn_now:
+            return store_and_act(carry, packed, random)
         if batch_size not in step_fns:
             step_fns[batch_size] = make_step(batch_size)
-        return step_fns[batch_size](carry, packed, random, learn_now)
+        return step_fns[batch_size](carry, packed, random)
 
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(step_fns),
                        compiled_programs=lambda: {b: f._cache_size() for b, f in step_fns.items()},
-                       cfg=cfg, row_size=row_size)
+                       store_programs=store_and_act._cache_size, cfg=cfg, row_size=row_size)
 
 
 def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
