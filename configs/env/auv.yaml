@@ -1,8 +1,8 @@
 # @package _global_
 # 6-DOF BlueROV2-Heavy-like vehicle (envs/auv.py): reach and hold a random pose from 8 thruster commands.
-# NOT tuned. The trainer settings are the loop that was checked to learn on a CPU (BENCHMARKS.md, AUV smoke
-# run: one seed, 200k steps, eval return -730 -> about -100, not yet holding the pose), with a GPU-sized budget;
-# N = 2 critics 2x256 as the tuned Brax presets; d = 2 per critic.
+# NOT searched. This loop met issue 5's goals on ONE seed (BENCHMARKS.md, one H100, 3M steps in 80 s per
+# reward): tracking 0.95x the PID's RMS position error and 0.91x its settling time; energy-aware −92%
+# energy at +3% RMS. N = 2 critics 2x256 as the tuned Brax presets; d = 2 per critic.
 # env.reward=energy (tracking − env.energy_weight · power / power_ref) or env.reward=power_budget
 # (env.power_budget W); any other AUV(...) keyword or AUVParams field works too (env.max_distance=1.0, env.mass=14.0)
 env:
@@ -11,7 +11,7 @@ env:
   backend: null          # pure JAX
   action_repeat: 1
   reward: tracking       # tracking | energy | power_budget
-total_env_steps: 5000000
+total_env_steps: 3000000
 num_envs: 256
 unroll_length: 1
 updates_per_step: 16
