@@ -189,9 +189,9 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 
     def make_step(batch_size: int | None) -> Callable:
         """The step with `k` updates at `batch_size`, or (None) the step without updates. Whether a
-        step learns is known on the host, so it picks the program: no `lax.cond` in the step, whose
-        predicate a GPU would copy to the host mid-step and whose branch it would launch kernel by
-        kernel instead of as one command buffer (CUDA graph)."""
+        step learns is known on the host, so it picks the program and the step holds no `lax.cond`:
+        where XLA does not put a conditional into a command buffer (CUDA graph), a GPU reads its
+        predicate back to the host mid-step and launches the branch kernel by kernel."""
 
         def step(carry, packed, random):
             """carry (agent, buffer, stats, key); packed (n, row_size + 1): the rows and the keep-mask column.
