@@ -4,6 +4,7 @@ import csv
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import jax
@@ -108,7 +109,11 @@ def test_resume_continues_to_the_same_result(tmp_path):
     part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512"))
     cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part"), resolve=True)
     cfg["resume"] = str(part)
-    resumed = run(cfg)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        resumed = run(cfg)
+    # the restored state has the types the programs were compiled for ahead of time: none compiled again
+    assert not [w for w in caught if "compiled for ahead of time" in str(w.message)]
     a = list(csv.DictReader((full / "metrics.csv").open()))[-1]
     b = list(csv.DictReader((resumed / "metrics.csv").open()))[-1]
     assert a["env_steps"] == b["env_steps"] == "1024"

@@ -10,7 +10,7 @@ from test_envs import Scripted
 import envs
 from envs.wrappers import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 from tqc_jax import TQCConfig, buffer, make_tqc
-from tqc_jax.train import TrainConfig, make_trainer
+from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
 
 SMALL = TQCConfig(n_critics=2, n_quantiles=10, critic_hidden=(32, 32), actor_hidden=(32, 32))
 
@@ -59,6 +59,37 @@ def test_iteration_compiles_once_and_learns_after_learning_starts():
     assert int(state.agent.step) == 4 * cfg.updates_per_iteration
     assert cfg.replay_ratio == pytest.approx(1 * 8 / 20)
 
+
+
+def test_concurrently_compiled_programs_give_the_jitted_results():
+    _, trainer = scripted_trainer(learning_starts=20)
+    compiled = compile_concurrently(trainer, jax.random.key(3))
+    assert all(f.compiled is not None for f in (compiled.init, compiled.iteration, compiled.evaluate))
+    a, b = trainer.init(jax.random.key(3)), compiled.init(jax.random.key(3))
+    for _ in range(3):  # before and after learning starts
+        a, metrics_a = trainer.iteration(a)
+        b, metrics_b = compiled.iteration(b)
+    for x, y in zip(jax.tree.leaves((a, metrics_a)), jax.tree.leaves((b, metrics_b))):
+        np.testing.assert_array_equal(np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x),
+                                      np.asarray(jax.random.key_data(y) if jnp.issubdtype(y.dtype, jax.dtypes.prng_key) else y))
+    key = jax.random.fold_in(jax.random.key(4), 7)
+    ev_a, ev_b = trainer.evaluate(a.agent, a.obs_stats, key), compiled.evaluate(b.agent, b.obs_stats, key)
+    assert jax.tree.map(float, ev_a) == jax.tree.map(float, ev_b)
+    # the shapes from jax.eval_shape were those of the real state: no call fell back to jit
+    assert all(f.compiled is not None for f in (compiled.init, compiled.iteration, compiled.evaluate))
+    assert compiled.iteration.jitted._cache_size() == 1  # only the reference calls above went through jit
+
+
+def test_a_precompiled_program_falls_back_to_jit_for_other_argument_types():
+    from tqc_jax.train import _Compiled
+
+    jitted = jax.jit(lambda x: x * 2.0)
+    program = _Compiled(jitted, jitted.lower(jnp.zeros(3)).compile())
+    np.testing.assert_array_equal(program(jnp.ones(3)), 2.0)
+    assert program.compiled is not None and jitted._cache_size() == 0
+    with pytest.warns(UserWarning, match="compiled for ahead of time"):
+        np.testing.assert_array_equal(program(jnp.ones(4)), 2.0)  # another shape: compiled by jit instead
+    assert program.compiled is None and jitted._cache_size() == 1
 
 def test_warmup_actions_are_uniform_in_bounds():
     cfg, trainer = scripted_trainer(unroll_length=50, updates_per_step=0.02)

@@ -239,7 +239,12 @@ class _Compiled:
         if self.compiled is not None:
             try:
                 return self.compiled(*args)
-            except TypeError:  # the argument types differ: compile for them, as jit would
+            except TypeError as e:  # the argument types differ: compile for them, as jit would
+                import warnings
+
+                warnings.warn(f"{getattr(self.jitted, '__name__', 'program')}: arguments differ from the ones it was "
+                              f"compiled for ahead of time, compiling again ({str(e).splitlines()[0][:200]})",
+                              stacklevel=2)
                 self.compiled = None
         return self.jitted(*args)
 
