@@ -91,6 +91,41 @@ def test_a_precompiled_program_falls_back_to_jit_for_other_argument_types():
         np.testing.assert_array_equal(program(jnp.ones(4)), 2.0)  # another shape: compiled by jit instead
     assert program.compiled is None and jitted._cache_size() == 1
 
+
+class Lifetime:
+    """Reward 1 a step; the episode terminates after a lifetime L in 1..9 drawn at reset (obs[1])."""
+
+    observation_size = 2
+    action_size = 1
+
+    def reset(self, rng):
+        from envs.core import EnvState
+
+        life = jax.random.randint(rng, (), 1, 10).astype(jnp.float32)
+        return EnvState(jnp.zeros(()), jnp.stack([jnp.zeros(()), life]), jnp.zeros(()), jnp.zeros(()))
+
+    def step(self, state, action):
+        t = state.pipeline_state + 1
+        return state.replace(pipeline_state=t, obs=jnp.stack([t, state.obs[1]]), reward=jnp.ones(()),
+                             done=(t >= state.obs[1]).astype(jnp.float32))
+
+
+def test_evaluation_statistics_are_those_of_each_envs_first_episode():
+    n, limit = 64, 6  # lifetimes above 6 end at the time limit instead
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Lifetime(), episode_length=limit), n))
+    agent = make_tqc(SMALL, Lifetime.observation_size, Lifetime.action_size)
+    cfg = TrainConfig(num_envs=n, batch_size=8, buffer_capacity=1000, warmup_steps=0, learning_starts=0)
+    trainer = make_trainer(env, env, agent, cfg, eval_episode_length=limit)
+    state = trainer.init(jax.random.key(0))
+    key = jax.random.key(5)
+    expected = np.minimum(np.asarray(env.reset(key).obs[:, 1]), limit)  # return = length = min(L, limit)
+    assert expected.min() < limit and (expected == limit).any()
+    out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
+    assert float(out["eval_return_mean"]) == pytest.approx(expected.mean())
+    assert float(out["eval_return_std"]) == pytest.approx(expected.std(), rel=1e-5)
+    assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())
+    assert float(out["eval_length_mean"]) == pytest.approx(expected.mean())
+
 def test_warmup_actions_are_uniform_in_bounds():
     cfg, trainer = scripted_trainer(unroll_length=50, updates_per_step=0.02)
     state, _ = trainer.iteration(trainer.init(jax.random.key(2)))

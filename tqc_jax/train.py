@@ -199,21 +199,27 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         return agent.act(actor_params, normalizer(stats)(obs), deterministic=True)
 
     def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
-        """Deterministic policy on `eval_env` for one episode per eval env: return and length stats."""
+        """Deterministic policy on `eval_env` for one episode per eval env: return and length stats.
+        Stepping stops once every eval env has ended its first episode (early policies that fall
+        at once cost a few steps, not `eval_episode_length`)."""
         env_state = eval_env.reset(key)
         n = env_state.obs.shape[0]
 
-        def step(carry, _):
-            env_state, ret, length, alive = carry
+        def step(carry):
+            t, env_state, ret, length, alive = carry
             action = policy(agent_state.actor_params, stats, env_state.obs)
             env_state = eval_env.step(env_state, action)
-            ret = ret + alive * env_state.reward
+            ret = ret + jnp.where(alive > 0, env_state.reward, 0.0)  # later episodes of the env count for nothing
             length = length + alive
             alive = alive * (1.0 - env_state.done)
-            return (env_state, ret, length, alive), None
+            return t + 1, env_state, ret, length, alive
 
-        init_carry = (env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n))
-        (_, ret, length, _), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
+        def running(carry):
+            t, *_, alive = carry
+            return (t < eval_episode_length) & jnp.any(alive > 0)
+
+        init_carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n))
+        _, _, ret, length, _ = jax.lax.while_loop(running, step, init_carry)
         return dict(
             eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret), eval_return_min=jnp.min(ret),
             eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
