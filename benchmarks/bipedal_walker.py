@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -58,12 +59,19 @@ def run_ours(task: str, seed: int, budget: float, envs: int, out: Path, extra: l
     if envs > 1:
         cmd.append("env.vectorization=async")
     t = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT)
     try:
-        subprocess.run(cmd, cwd=ROOT, timeout=budget)
+        proc.wait(timeout=budget)
         status = "finished"
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired:  # SIGINT: the run stops between steps with a checkpoint
         status = f"wall-clock limit {budget:.0f}s"
-    wall = time.perf_counter() - t
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    wall = min(time.perf_counter() - t, budget)  # the checkpoint written after the limit is not counted
     rows = list(csv.DictReader((run_dir / "episodes.csv").open())) if (run_dir / "episodes.csv").exists() else []
     returns = [float(r["return"]) for r in rows]
     hit = episodes_to(returns)

@@ -286,3 +286,39 @@ def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
     assert [int(r["env_steps"]) for r in rows] == [256, 512]
     assert rows[0]["eval_return_mean"] == "" and float(rows[1]["eval_return_mean"]) < 0  # pendulum returns are < 0
     assert np.isfinite(float(rows[1]["critic_loss"]))
+
+
+@pytest.mark.parametrize("loop", ["on-device", "host"])
+def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(tmp_path, loop):
+    """SIGINT (Ctrl-C) mid-run: the state reached is checkpointed, though no periodic checkpoint is due."""
+    import signal
+    import time
+
+    from tqc_jax import checkpoint
+
+    run_dir = tmp_path / "run"
+    args = [*TINY, "total_env_steps=100000000", "checkpoint_every=100000000", "eval_every=256"]
+    if loop == "host":
+        args = ["env=gym", "env.id=Pendulum-v1", "num_envs=1", "algo.n_critics=2", "algo.n_quantiles=5",
+                "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=1", "buffer_capacity=4096",
+                "batch_size=16", "warmup_steps=50", "total_env_steps=100000000", "checkpoint_every=100000000",
+                "eval_every=200", "progress=false"]
+    proc = subprocess.Popen([sys.executable, "-m", "tqc_jax.run", *args, f"run_dir={run_dir}"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 400
+    while not (run_dir / "metrics.csv").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.5)  # a metrics row: training is under way
+    assert proc.poll() is None, proc.stdout.read()[-3000:]
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 130  # the interrupt still ends the run, as a Ctrl-C does
+    assert "interrupted at env step" in out, out[-3000:]
+    found = checkpoint.latest(run_dir / "checkpoints")
+    assert found is not None and found[0] > 0  # the only checkpoint: the one the interrupt wrote
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert found[0] >= int(rows[-1]["env_steps"])
+    more = str(found[0] + (512 if loop == "on-device" else 100))
+    again = subprocess.run([sys.executable, "-m", "tqc_jax.run", f"resume={run_dir}", f"total_env_steps={more}"],
+                           capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert checkpoint.latest(run_dir / "checkpoints")[0] >= int(more)

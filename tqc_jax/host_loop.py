@@ -271,7 +271,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     import time
     from pathlib import Path
 
-    from tqc_jax.run import _append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _tensorboard, save_state
+    from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _tensorboard,
+                             DeferredInterrupt, save_on_interrupt, save_state)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -306,78 +307,96 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     # the host simulators, handing the jitted step to the device, and waiting for the action back
     phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
     t_row = time.perf_counter()
-    while env_steps < hc.total_env_steps:
-        t_a = time.perf_counter()
-        step = env.step(action)
-        fill_packed(packed, obs, action, step, hc.reward_scale)
-        t_b = time.perf_counter()
-        phase["t_env"] += t_b - t_a
-        stored = int(step["valid"].sum())
-        env_steps += stored
-        batch_size = hc.batch_size_at(updates)
-        ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
-        if ready:
-            credit += hc.utd * stored
-        learn_now = ready and credit >= hc.updates_per_call
-        if learn_now:
-            credit -= hc.updates_per_call
-        t_b = time.perf_counter()
-        carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
-                                                       batch_size)
-        phase["t_dispatch"] += time.perf_counter() - t_b
-        if learn_now:
-            updates += hc.updates_per_call
-            metrics = step_metrics
-        for r, length in zip(step["episode_returns"], step["episode_lengths"]):
-            episodes += 1
-            recent = (recent + [float(r)])[-10:]
-            _append_csv(episodes_path, {"episode": episodes, "env_steps": env_steps, "return": float(r),
-                                        "length": int(length), "return_mean_last_10": float(np.mean(recent)),
-                                        "wall_s": time.time() - t0})
-        obs = step["next_obs"]
-        t_b = time.perf_counter()
-        action = np.asarray(action_dev)  # the one device→host transfer of the step
-        phase["t_wait"] += time.perf_counter() - t_b
-        agent_state, buffer_state, stats, key = carry
-        if progress is not None and progress.due():
-            progress.show(env_steps, last_eval)
-        stop = ((hc.max_episodes is not None and episodes >= hc.max_episodes)
-                or (hc.solved_return is not None and len(recent) == 10 and np.mean(recent) >= hc.solved_return))
-        finished = env_steps >= hc.total_env_steps or stop
-        if env_steps >= next_eval or env_steps >= next_checkpoint or finished:
-            row = {**_scalars(metrics), "env_steps": env_steps, "updates": updates, "episodes": episodes,
-                   "batch_size": hc.batch_size_at(updates), "wall_s": time.time() - t0}
-            span = max(time.perf_counter() - t_row, 1e-9)
-            row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
-            phase = dict.fromkeys(phase, 0.0)
-            _check_finite(env_steps, row, obs)
-            if env_steps >= next_eval or finished:
-                row.update(evaluate(trainer, eval_env, agent_state, stats, eval_seed + env_steps))
-                last_eval = row["eval_return_mean"]
-                next_eval = (env_steps // eval_every + 1) * eval_every
-            _append_csv(csv_path, row)
-            if writer is not None:
-                for k_, v in row.items():
-                    if math.isfinite(v):
-                        writer.add_scalar(k_, v, env_steps)
-                writer.flush()
-            if env_steps >= next_checkpoint or finished:
-                agent_state, buffer_state, stats, key = carry
-                state = HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
-                                  jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
-                                  jnp.asarray(credit, jnp.float32))
-                save_state(run_dir / "checkpoints", env_steps, state, cfg)
-                next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
-            if progress is not None:
-                progress.show(env_steps, last_eval, newline=True)
-            t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
-        if stop:
-            print(f"stopped at {episodes} episodes, {env_steps} env steps: "
-                  + ("max_episodes reached" if hc.max_episodes is not None and episodes >= hc.max_episodes
-                     else f"mean of the last 10 episode returns {np.mean(recent):.1f} >= solved_return"), flush=True)
-            break
-    if writer is not None:
-        writer.close()
-    env.close()
-    eval_env.close()
+    interrupt = DeferredInterrupt().__enter__()
+    try:
+        while env_steps < hc.total_env_steps:
+            interrupt.check()  # between vector steps, where the carry and the counters agree
+            t_a = time.perf_counter()
+            try:
+                step = env.step(action)
+            except Exception:
+                interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
+                raise
+            fill_packed(packed, obs, action, step, hc.reward_scale)
+            t_b = time.perf_counter()
+            phase["t_env"] += t_b - t_a
+            stored = int(step["valid"].sum())
+            env_steps += stored
+            batch_size = hc.batch_size_at(updates)
+            ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
+            if ready:
+                credit += hc.utd * stored
+            learn_now = ready and credit >= hc.updates_per_call
+            if learn_now:
+                credit -= hc.updates_per_call
+            t_b = time.perf_counter()
+            carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
+                                                           batch_size)
+            phase["t_dispatch"] += time.perf_counter() - t_b
+            if learn_now:
+                updates += hc.updates_per_call
+                metrics = step_metrics
+            for r, length in zip(step["episode_returns"], step["episode_lengths"]):
+                episodes += 1
+                recent = (recent + [float(r)])[-10:]
+                _append_csv(episodes_path, {"episode": episodes, "env_steps": env_steps, "return": float(r),
+                                            "length": int(length), "return_mean_last_10": float(np.mean(recent)),
+                                            "wall_s": time.time() - t0})
+            obs = step["next_obs"]
+            t_b = time.perf_counter()
+            action = np.asarray(action_dev)  # the one device→host transfer of the step
+            phase["t_wait"] += time.perf_counter() - t_b
+            agent_state, buffer_state, stats, key = carry
+            if progress is not None and progress.due():
+                progress.show(env_steps, last_eval)
+            stop = ((hc.max_episodes is not None and episodes >= hc.max_episodes)
+                    or (hc.solved_return is not None and len(recent) == 10 and np.mean(recent) >= hc.solved_return))
+            finished = env_steps >= hc.total_env_steps or stop
+            if env_steps >= next_eval or env_steps >= next_checkpoint or finished:
+                row = {**_scalars(metrics), "env_steps": env_steps, "updates": updates, "episodes": episodes,
+                       "batch_size": hc.batch_size_at(updates), "wall_s": time.time() - t0}
+                span = max(time.perf_counter() - t_row, 1e-9)
+                row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
+                phase = dict.fromkeys(phase, 0.0)
+                _check_finite(env_steps, row, obs)
+                if env_steps >= next_eval or finished:
+                    row.update(evaluate(trainer, eval_env, agent_state, stats, eval_seed + env_steps))
+                    last_eval = row["eval_return_mean"]
+                    next_eval = (env_steps // eval_every + 1) * eval_every
+                _append_csv(csv_path, row)
+                if writer is not None:
+                    for k_, v in row.items():
+                        if math.isfinite(v):
+                            writer.add_scalar(k_, v, env_steps)
+                    writer.flush()
+                if env_steps >= next_checkpoint or finished:
+                    agent_state, buffer_state, stats, key = carry
+                    state = HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
+                                      jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
+                                      jnp.asarray(credit, jnp.float32))
+                    save_state(run_dir / "checkpoints", env_steps, state, cfg)
+                    next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
+                if progress is not None:
+                    progress.show(env_steps, last_eval, newline=True)
+                t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
+            if stop:
+                print(f"stopped at {episodes} episodes, {env_steps} env steps: "
+                      + ("max_episodes reached" if hc.max_episodes is not None and episodes >= hc.max_episodes
+                         else f"mean of the last 10 episode returns {np.mean(recent):.1f} >= solved_return"), flush=True)
+                break
+    except KeyboardInterrupt:
+        def current():
+            agent_state, buffer_state, stats, key = carry
+            return env_steps, HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
+                                        jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
+                                        jnp.asarray(credit, jnp.float32))
+
+        save_on_interrupt(run_dir, current, cfg)
+        raise
+    finally:  # the host simulators' worker processes end with the run, however it ends
+        interrupt.__exit__()
+        if writer is not None:
+            writer.close()
+        env.close()
+        eval_env.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)

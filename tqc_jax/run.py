@@ -15,7 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -220,31 +220,39 @@ def run(cfg: Any) -> Path:
     t0, last_eval = time.time(), float("nan")
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
-    for it in range(start_iteration, n_iterations):
-        state, metrics = trainer.iteration(state)
-        done_it = it + 1
-        if progress is not None and progress.due():  # one small device sync a second at most
-            progress.show(int(state.env_steps), last_eval)
-        if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
-            step = int(state.env_steps)
-            row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
-            _check_finite(step, row, state.env_state.obs)
-            if done_it % eval_every == 0 or done_it == n_iterations:
-                k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
-                row.update(_scalars(trainer.evaluate(state.agent, state.obs_stats, k)))
-                last_eval = row["eval_return_mean"]
-            _append_csv(csv_path, row)
-            if writer is not None:
-                for k, v in row.items():
-                    if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
-                        writer.add_scalar(k, v, step)
-                writer.flush()
-            if done_it % checkpoint_every == 0 or done_it == n_iterations:
-                save_state(run_dir / "checkpoints", step, state, cfg)
-            if progress is not None:
-                progress.show(step, last_eval, newline=True)
-    if writer is not None:
-        writer.close()
+    interrupt = DeferredInterrupt().__enter__()
+    try:
+        for it in range(start_iteration, n_iterations):
+            interrupt.check()  # between iterations, where `state` is whole
+            state, metrics = trainer.iteration(state)
+            done_it = it + 1
+            if progress is not None and progress.due():  # one small device sync a second at most
+                progress.show(int(state.env_steps), last_eval)
+            if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
+                step = int(state.env_steps)
+                row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
+                _check_finite(step, row, state.env_state.obs)
+                if done_it % eval_every == 0 or done_it == n_iterations:
+                    k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
+                    row.update(_scalars(trainer.evaluate(state.agent, state.obs_stats, k)))
+                    last_eval = row["eval_return_mean"]
+                _append_csv(csv_path, row)
+                if writer is not None:
+                    for k, v in row.items():
+                        if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
+                            writer.add_scalar(k, v, step)
+                    writer.flush()
+                if done_it % checkpoint_every == 0 or done_it == n_iterations:
+                    save_state(run_dir / "checkpoints", step, state, cfg)
+                if progress is not None:
+                    progress.show(step, last_eval, newline=True)
+    except KeyboardInterrupt:
+        save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
+        raise
+    finally:
+        interrupt.__exit__()
+        if writer is not None:
+            writer.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
 
@@ -307,6 +315,57 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
+
+
+class DeferredInterrupt:
+    """While a training loop runs, SIGINT (Ctrl-C) and SIGTERM (a scheduler's preemption) only set
+    `requested`; the loop reads it between steps, where the state is whole (an interrupt inside a
+    call that donates the state would lose it), and stops with a checkpoint. A second signal
+    interrupts at once. Outside the main thread signals cannot be caught, and nothing changes."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __enter__(self) -> "DeferredInterrupt":
+        import signal
+        import threading
+
+        self.requested, self._previous = False, {}
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                number = getattr(signal, name)
+                self._previous[number] = signal.signal(number, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ninterrupt: stopping after this step with a checkpoint (again to stop at once)", flush=True)
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc) -> bool:
+        import signal
+
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+        return False
+
+
+def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict) -> None:
+    """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
+    second, immediate interrupt can fall inside a call that donated the state; then the last
+    periodic checkpoint is the one to resume from."""
+    try:
+        step, state = current()
+        path = save_state(run_dir / "checkpoints", step, state, cfg)
+        print(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}", flush=True)
+    except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
+        found = checkpoint.latest(run_dir / "checkpoints")
+        print(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
+              f"the last checkpoint is {found[1] if found else 'none'}", flush=True)
 
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
@@ -389,7 +448,10 @@ def main() -> None:
             cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
         run(cfg)
 
-    _main()
+    try:
+        _main()
+    except KeyboardInterrupt:  # the loop has checkpointed and said where; no traceback for a Ctrl-C
+        raise SystemExit(130)
 
 
 def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
