@@ -322,3 +322,15 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
                            capture_output=True, text=True, timeout=600, cwd=REPO)
     assert again.returncode == 0, again.stderr[-3000:]
     assert checkpoint.latest(run_dir / "checkpoints")[0] >= int(more)
+
+
+def test_the_default_run_dir_names_env_algo_and_seed(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=TINY + ["seed=3", "total_env_steps=256", "eval_every=256",
+                                                  "checkpoint_every=256", "progress=false"])
+    run_dir = run(cfg)
+    assert run_dir.parent == Path("runs") and run_dir.name.startswith("pendulum_tqc_s3_")
+    assert (tmp_path / run_dir / "metrics.csv").exists()

@@ -187,7 +187,7 @@ def run(cfg: Any) -> Path:
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
     run_dir = Path(resume or cfg.get("run_dir") or
-                   f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_{time.strftime('%Y%m%d-%H%M%S')}")
+                   f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_s{cfg.get('seed', 0)}_{time.strftime('%Y%m%d-%H%M%S')}")
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
