@@ -9,7 +9,7 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          (its progress callback raises once the budget is spent; the curve so far is kept).
   ours   `tqc_jax.train.make_trainer` with a named preset (PRESETS) on a task and backend, until a
          wall-clock budget. Every iteration is timed to its end (one scalar read per iteration),
-         evaluation (128 envs, deterministic, 1000 steps, as Brax's evaluator) runs every
+         evaluation (128 envs, deterministic, always 1000 steps as Brax's evaluator) runs every
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
          time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
          `--sequential-compile` one after the other: the iteration's, then eval's), env steps/s of
@@ -223,7 +223,8 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend)
     eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
-    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length)
+    # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like
+    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     if concurrent_compile:  # as `tqc_jax.run` does: init, iteration and evaluate compile at once

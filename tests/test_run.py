@@ -288,9 +288,10 @@ def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
     assert np.isfinite(float(rows[1]["critic_loss"]))
 
 
-@pytest.mark.parametrize("loop", ["on-device", "host"])
+@pytest.mark.parametrize("loop", ["on-device", "host", "host-async"])
 def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(tmp_path, loop):
-    """SIGINT (Ctrl-C) mid-run: the state reached is checkpointed, though no periodic checkpoint is due."""
+    """SIGINT (Ctrl-C) mid-run: the state reached is checkpointed, though no periodic checkpoint is due.
+    host-async: as a terminal's Ctrl-C, to the whole process group, async env workers included."""
     import signal
     import time
 
@@ -298,18 +299,25 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
 
     run_dir = tmp_path / "run"
     args = [*TINY, "total_env_steps=100000000", "checkpoint_every=100000000", "eval_every=256"]
-    if loop == "host":
+    if loop.startswith("host"):
         args = ["env=gym", "env.id=Pendulum-v1", "num_envs=1", "algo.n_critics=2", "algo.n_quantiles=5",
                 "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=1", "buffer_capacity=4096",
                 "batch_size=16", "warmup_steps=50", "total_env_steps=100000000", "checkpoint_every=100000000",
                 "eval_every=200", "progress=false"]
+    if loop == "host-async":
+        args = [a for a in args if not a.startswith(("num_envs", "eval_envs"))]
+        args += ["num_envs=2", "eval_envs=2", "env.vectorization=async"]
     proc = subprocess.Popen([sys.executable, "-m", "tqc_jax.run", *args, f"run_dir={run_dir}"], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=loop == "host-async")
     deadline = time.time() + 400
     while not (run_dir / "metrics.csv").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.5)  # a metrics row: training is under way
     assert proc.poll() is None, proc.stdout.read()[-3000:]
-    proc.send_signal(signal.SIGINT)
+    if loop == "host-async":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 130  # the interrupt still ends the run, as a Ctrl-C does
     assert "interrupted at env step" in out, out[-3000:]
@@ -334,3 +342,14 @@ def test_the_default_run_dir_names_env_algo_and_seed(tmp_path, monkeypatch):
     run_dir = run(cfg)
     assert run_dir.parent == Path("runs") and run_dir.name.startswith("pendulum_tqc_s3_")
     assert (tmp_path / run_dir / "metrics.csv").exists()
+
+
+def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, monkeypatch, capsys):
+    """orbax's forced save deletes the old directory before writing: a second signal there would leave none."""
+    import tqc_jax.run as run_module
+
+    (tmp_path / "checkpoints" / "step_512").mkdir(parents=True)  # written just before, or resumed from
+    monkeypatch.setattr(run_module, "save_state", lambda *a, **k: pytest.fail("rewrote step_512"))
+    run_module.save_on_interrupt(tmp_path, lambda: (512, None), {})
+    assert "interrupted at env step 512" in capsys.readouterr().out
+    assert (tmp_path / "checkpoints" / "step_512").is_dir()

@@ -126,6 +126,37 @@ def test_evaluation_statistics_are_those_of_each_envs_first_episode():
     assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())
     assert float(out["eval_length_mean"]) == pytest.approx(expected.mean())
 
+
+class LongLived(Lifetime):
+    """Lifetime without an auto-reset: stepping on past the end gives NaN rewards, and every step is counted."""
+
+    calls = 0
+
+    def step(self, state, action):
+        jax.debug.callback(lambda: setattr(LongLived, "calls", LongLived.calls + 1))
+        state = super().step(state, action)
+        return state.replace(reward=jnp.where(state.pipeline_state > state.obs[1], jnp.nan, 1.0))
+
+
+@pytest.mark.parametrize("early_exit", [True, False])
+def test_evaluation_stops_early_and_ignores_what_follows_each_first_episode(early_exit):
+    n = 8
+    env = VmapWrapper(EpisodeWrapper(LongLived(), episode_length=1000), n)  # lifetimes 1..9, limit 1000
+    agent = make_tqc(SMALL, Lifetime.observation_size, Lifetime.action_size)
+    cfg = TrainConfig(num_envs=n, batch_size=8, buffer_capacity=1000, warmup_steps=0, learning_starts=0)
+    trainer = make_trainer(env, env, agent, cfg, eval_episode_length=1000, eval_early_exit=early_exit)
+    state = trainer.init(jax.random.key(0))
+    key = jax.random.key(6)
+    expected = np.asarray(env.reset(key).obs[:, 1])
+    LongLived.calls = 0
+    out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
+    jax.effects_barrier()
+    assert np.isfinite(float(out["eval_return_mean"]))  # the NaN rewards after each first episode are masked
+    assert float(out["eval_return_mean"]) == pytest.approx(expected.mean())
+    assert float(out["eval_length_mean"]) == pytest.approx(expected.mean())
+    # the callback runs once per vector step (vmap batches it)
+    assert LongLived.calls == (50 if early_exit else 1000)  # one chunk of 50: every lifetime ends by step 9
+
 def test_warmup_actions_are_uniform_in_bounds():
     cfg, trainer = scripted_trainer(unroll_length=50, updates_per_step=0.02)
     state, _ = trainer.iteration(trainer.init(jax.random.key(2)))

@@ -397,6 +397,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         interrupt.__exit__()
         if writer is not None:
             writer.close()
-        env.close()
-        eval_env.close()
+        for e in (env, eval_env):  # after a terminal's Ctrl-C the async workers are gone: closing may fail
+            try:
+                e.close()
+            except Exception as err:  # noqa: BLE001 - must not replace the run's own outcome
+                print(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}", flush=True)
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)

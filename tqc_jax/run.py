@@ -339,11 +339,11 @@ class DeferredInterrupt:
     def _handle(self, signum, frame) -> None:
         if self.requested:
             raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupt: stopping after this step with a checkpoint (again to stop at once)", flush=True)
+        self.requested = True  # only the flag: printing here could re-enter a stdout write under way
 
     def check(self) -> None:
         if self.requested:
+            print("\ninterrupt: stopping here with a checkpoint (a second signal stops at once)", flush=True)
             raise KeyboardInterrupt
 
     def __exit__(self, *exc) -> bool:
@@ -360,7 +360,9 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
     periodic checkpoint is the one to resume from."""
     try:
         step, state = current()
-        path = save_state(run_dir / "checkpoints", step, state, cfg)
+        path = run_dir / "checkpoints" / f"step_{int(step)}"
+        if not path.exists():  # one there holds this very state (written just before, or resumed from):
+            path = save_state(run_dir / "checkpoints", step, state, cfg)  # never delete it to rewrite it
         print(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}", flush=True)
     except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
         found = checkpoint.latest(run_dir / "checkpoints")

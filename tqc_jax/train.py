@@ -112,8 +112,10 @@ class Trainer(NamedTuple):
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
 
 
-def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000) -> Trainer:
-    """`env`, `eval_env`: from `envs.make(...)` (batched, auto-reset); `agent`: `make_tqc` / `make_sac`."""
+def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
+                 eval_early_exit: bool = True) -> Trainer:
+    """`env`, `eval_env`: from `envs.make(...)` (batched, auto-reset); `agent`: `make_tqc` / `make_sac`.
+    `eval_early_exit=False` always steps evaluation `eval_episode_length` times, as Brax's evaluator does."""
     if getattr(env, "num_envs", cfg.num_envs) != cfg.num_envs:
         raise ValueError(f"num_envs={cfg.num_envs} does not match the environment's {env.num_envs}")
     obs_size, action_size = env.observation_size, env.action_size
@@ -200,26 +202,36 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
 
     def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
         """Deterministic policy on `eval_env` for one episode per eval env: return and length stats.
-        Stepping stops once every eval env has ended its first episode (early policies that fall
-        at once cost a few steps, not `eval_episode_length`)."""
+        With `eval_early_exit`, stepping stops once every eval env has ended its first episode (early
+        policies that fall at once cost a few steps, not `eval_episode_length`); the stop is checked
+        every `chunk` steps, so a GPU reads the predicate back once a chunk, not once a step."""
         env_state = eval_env.reset(key)
         n = env_state.obs.shape[0]
 
-        def step(carry):
+        def step(carry, _):
             t, env_state, ret, length, alive = carry
+            alive = alive * (t < eval_episode_length)  # a last chunk's steps past the limit count for nothing
             action = policy(agent_state.actor_params, stats, env_state.obs)
             env_state = eval_env.step(env_state, action)
             ret = ret + jnp.where(alive > 0, env_state.reward, 0.0)  # later episodes of the env count for nothing
             length = length + alive
             alive = alive * (1.0 - env_state.done)
-            return t + 1, env_state, ret, length, alive
-
-        def running(carry):
-            t, *_, alive = carry
-            return (t < eval_episode_length) & jnp.any(alive > 0)
+            return (t + 1, env_state, ret, length, alive), None
 
         init_carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n))
-        _, _, ret, length, _ = jax.lax.while_loop(running, step, init_carry)
+        if eval_early_exit:
+            chunk = min(50, eval_episode_length)
+
+            def running(carry):
+                t, *_, alive = carry
+                return (t < eval_episode_length) & jnp.any(alive > 0)
+
+            def steps(carry):
+                return jax.lax.scan(step, carry, None, length=chunk)[0]
+
+            _, _, ret, length, _ = jax.lax.while_loop(running, steps, init_carry)
+        else:
+            (_, _, ret, length, _), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
         return dict(
             eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret), eval_return_min=jnp.min(ret),
             eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
