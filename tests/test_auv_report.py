@@ -1,0 +1,35 @@
+"""benchmarks/auv_report.py's multi-seed table and per-seed goal verdicts, on made-up metrics."""
+
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("auv_report", REPO / "benchmarks" / "auv_report.py")
+auv_report = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(auv_report)
+
+
+def metrics(pos, settle, energy):
+    return dict(rms_pos_m=pos, rms_att_deg=2.0, settling_time_s=settle, settled=1.0, overshoot_pos_m=0.0,
+                overshoot_att_deg=0.0, mean_power_w=energy / 20, peak_power_w=100.0, energy_j=energy)
+
+
+def test_goals_are_judged_per_seed_pair():
+    pid = metrics(0.20, 1.50, 1000.0)
+    tracking = [metrics(0.18, 1.20, 4000.0), metrics(0.22, 1.40, 5000.0)]  # seed 1: worse RMS than the PID
+    energy = [metrics(0.19, 1.30, 2000.0), metrics(0.25, 1.50, 4000.0)]    # seed 1: -20% energy, +14% RMS
+    track_line, energy_line = auv_report.goal_lines(pid, tracking, energy)
+    assert "RMS pos 0.90x to 1.10x (goal ≤ 1x: met by 1/2 seeds)" in track_line
+    assert "settling 0.80x to 0.93x (goal ≤ 1x: met by 2/2 seeds)" in track_line
+    assert "energy -50% to -20% (goal ≤ −30%: met by 1/2 seeds)" in energy_line
+    assert "RMS pos +6% to +14% (goal ≤ +10%: met by 1/2 seeds)" in energy_line
+
+
+def test_a_reward_on_several_seeds_gets_a_mean_row_with_its_spread():
+    results = {"PID": metrics(0.2, 1.5, 1000.0), "TQC tracking (s0)": metrics(0.1, 1.0, 3000.0),
+               "TQC tracking (s1)": metrics(0.3, 2.0, 5000.0)}
+    lines = auv_report.table_lines(results, {"TQC tracking": ["TQC tracking (s0)", "TQC tracking (s1)"]})
+    assert len(lines) == 2 + 3 + 1
+    mean_row = lines[-1]
+    assert mean_row.startswith("| **TQC tracking, mean of 2 seeds [min–max]** | 0.200 [0.100–0.300] | ")
+    assert "| 4000 [3000–5000] |" in mean_row
