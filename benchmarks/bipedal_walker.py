@@ -43,6 +43,11 @@ def episodes_to(returns: list[float], target: float = 300.0, window: int = 10) -
     return None
 
 
+def first_episode_at(returns: list[float], target: float = 300.0) -> int | None:
+    """1-based episode whose own return first reaches `target` (walking at all, before holding it)."""
+    return next((i + 1 for i, r in enumerate(returns) if r >= target), None)
+
+
 def best_window_mean(returns: list[float], window: int = 100) -> float | None:
     if len(returns) < window:
         return None
@@ -79,6 +84,7 @@ def run_ours(task: str, seed: int, budget: float, envs: int, out: Path, extra: l
                 episodes=len(returns), env_steps=int(rows[-1]["env_steps"]) if rows else 0,
                 episodes_to_300=hit, wall_s_to_300=float(rows[hit - 1]["wall_s"]) if hit else None,
                 max_return=max(returns, default=None), best_100_mean=best_window_mean(returns),
+                first_episode_300=first_episode_at(returns), best_10_mean=best_window_mean(returns, 10),
                 cmd=" ".join(cmd[1:]))
 
 
@@ -112,21 +118,23 @@ def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None
                   wall_s=time.perf_counter() - t0, episodes=len(returns), env_steps=int(sum(env.get_episode_lengths())),
                   episodes_to_300=hit, wall_s_to_300=times[hit - 1] if hit else None,
                   max_return=max(returns, default=None), best_100_mean=best_window_mean(returns),
+                  first_episode_300=first_episode_at(returns), best_10_mean=best_window_mean(returns, 10),
                   hyperparameters=RL_ZOO_BIPEDAL, device=device)
     (out / f"sb3_easy_s{seed}.json").write_text(json.dumps(result, indent=1))
 
 
 def report(results: list[dict]) -> str:
-    lines = ["| impl | task | seed | envs | episodes to 300 | wall s to 300 | episodes | env steps | max return | best 100-ep mean | status |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| impl | task | seed | envs | episodes to 300 | wall s to 300 | episodes | env steps | first episode ≥ 300 | "
+             "max return | best 10-ep mean | best 100-ep mean | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(x, fmt="{:.0f}"):
         return fmt.format(x) if isinstance(x, (int, float)) else "–"
 
     for r in results:
         lines.append(f"| {r['impl']} | {r['task']} | {r['seed']} | {r['num_envs']} | {f(r['episodes_to_300'])} | "
-                     f"{f(r['wall_s_to_300'])} | {r['episodes']} | {r['env_steps']:,} | {f(r['max_return'])} | "
-                     f"{f(r['best_100_mean'])} | {r['status']} |")
+                     f"{f(r['wall_s_to_300'])} | {r['episodes']} | {r['env_steps']:,} | {f(r.get('first_episode_300'))} | "
+                     f"{f(r['max_return'])} | {f(r.get('best_10_mean'))} | {f(r['best_100_mean'])} | {r['status']} |")
     for impl in sorted({r["impl"] for r in results}):
         hits = [r["episodes_to_300"] for r in results if r["impl"] == impl and r["task"] == "easy"]
         if hits:

@@ -1,0 +1,25 @@
+"""benchmarks/bipedal_walker.py's episode statistics against direct re-computations."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("bipedal_walker", REPO / "benchmarks" / "bipedal_walker.py")
+bw = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bw)
+
+
+def test_episode_statistics():
+    rng = np.random.default_rng(0)
+    returns = list(rng.uniform(-120, 330, size=60))
+    means10 = [np.mean(returns[i - 10:i]) for i in range(10, 61)]
+    hit = next((i + 10 for i, m in enumerate(means10) if m >= 300), None)
+    assert bw.episodes_to(returns) == hit
+    assert bw.first_episode_at(returns) == 1 + int(np.argmax(np.array(returns) >= 300))
+    assert np.isclose(bw.best_window_mean(returns, 10), max(means10))
+    assert bw.best_window_mean(returns[:50], 100) is None  # fewer episodes than the window
+    solved = [0.0] * 5 + [310.0] * 10
+    assert bw.episodes_to(solved) == 15 and bw.first_episode_at(solved) == 6
+    assert bw.first_episode_at([1.0, 2.0]) is None
