@@ -307,7 +307,15 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     # the host simulators, handing the jitted step to the device, and waiting for the action back
     phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
     t_row = time.perf_counter()
-    interrupt = DeferredInterrupt().__enter__()
+
+    def current_state() -> tuple[int, HostState]:
+        """(env steps, the whole HostState) as of the last completed vector step: what a checkpoint holds."""
+        agent_state, buffer_state, stats, key = carry
+        return env_steps, HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
+                                    jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
+                                    jnp.asarray(credit, jnp.float32))
+
+    interrupt = DeferredInterrupt().install()
     try:
         while env_steps < hc.total_env_steps:
             interrupt.check()  # between vector steps, where the carry and the counters agree
@@ -370,11 +378,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                             writer.add_scalar(k_, v, env_steps)
                     writer.flush()
                 if env_steps >= next_checkpoint or finished:
-                    agent_state, buffer_state, stats, key = carry
-                    state = HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
-                                      jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
-                                      jnp.asarray(credit, jnp.float32))
-                    save_state(run_dir / "checkpoints", env_steps, state, cfg)
+                    save_state(run_dir / "checkpoints", *current_state(), cfg)
                     next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
                 if progress is not None:
                     progress.show(env_steps, last_eval, newline=True)
@@ -385,16 +389,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                          else f"mean of the last 10 episode returns {np.mean(recent):.1f} >= solved_return"), flush=True)
                 break
     except KeyboardInterrupt:
-        def current():
-            agent_state, buffer_state, stats, key = carry
-            return env_steps, HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
-                                        jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
-                                        jnp.asarray(credit, jnp.float32))
-
-        save_on_interrupt(run_dir, current, cfg)
+        save_on_interrupt(run_dir, current_state, cfg)
         raise
     finally:  # the host simulators' worker processes end with the run, however it ends
-        interrupt.__exit__()
+        interrupt.restore()
         if writer is not None:
             writer.close()
         for e in (env, eval_env):  # after a terminal's Ctrl-C the async workers are gone: closing may fail

@@ -220,7 +220,7 @@ def run(cfg: Any) -> Path:
     t0, last_eval = time.time(), float("nan")
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
-    interrupt = DeferredInterrupt().__enter__()
+    interrupt = DeferredInterrupt().install()
     try:
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
@@ -250,7 +250,7 @@ def run(cfg: Any) -> Path:
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
         raise
     finally:
-        interrupt.__exit__()
+        interrupt.restore()
         if writer is not None:
             writer.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
@@ -325,7 +325,7 @@ class DeferredInterrupt:
 
     SIGNALS = ("SIGINT", "SIGTERM")
 
-    def __enter__(self) -> "DeferredInterrupt":
+    def install(self) -> "DeferredInterrupt":
         import signal
         import threading
 
@@ -346,12 +346,12 @@ class DeferredInterrupt:
             print("\ninterrupt: stopping here with a checkpoint (a second signal stops at once)", flush=True)
             raise KeyboardInterrupt
 
-    def __exit__(self, *exc) -> bool:
+    def restore(self) -> None:
+        """The handlers from before `install`: call it in the loop's `finally`."""
         import signal
 
         for number, handler in self._previous.items():
             signal.signal(number, handler)
-        return False
 
 
 def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict) -> None:
