@@ -4,6 +4,7 @@ hyper-parameters for the env (hyperparams/tqc.yml), and the Hardcore's best 100-
 
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --budget-s 100 --out $OUT     # ours, per seed
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --parallel --budget-s 500 --out $OUT  # all at once
+    python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s 500 --out $OUT     # one process, vmapped
     python benchmarks/bipedal_walker.py sb3 --seeds 0 --budget-s 300 --out $OUT             # RL Zoo TQC
     python benchmarks/bipedal_walker.py hardcore --seeds 0 --budget-s 560 --envs 8 --out $OUT
     python benchmarks/bipedal_walker.py report DIR [DIR ...]                                 # the table
@@ -55,13 +56,27 @@ def best_window_mean(returns: list[float], window: int = 100) -> float | None:
     return float(np.max((c[window:] - c[:-window]) / window))
 
 
-def run_ours(task: str, seed: int, budget: float, envs: int, out: Path, extra: list[str]) -> dict:
-    run_dir = out / f"ours_{task}_s{seed}"
+def episode_stats(rows: list[dict]) -> dict:
+    """The statistics of one seed's episodes (rows of episodes.csv, in order)."""
+    returns = [float(r["return"]) for r in rows]
+    hit = episodes_to(returns)
+    return dict(episodes=len(returns), env_steps=int(rows[-1]["env_steps"]) if rows else 0, episodes_to_300=hit,
+                wall_s_to_300=float(rows[hit - 1]["wall_s"]) if hit else None, max_return=max(returns, default=None),
+                best_100_mean=best_window_mean(returns), first_episode_300=first_episode_at(returns),
+                best_10_mean=best_window_mean(returns, 10))
+
+
+def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, extra: list[str]) -> list[dict]:
+    """One process: one seed, or several consecutive seeds as vmapped lanes (`num_seeds`); a result per seed."""
+    if len(seeds) > 1 and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
+        raise SystemExit(f"--lanes needs consecutive seeds (lane s is seed first + s); got {seeds}")
+    run_dir = out / (f"ours_{task}_s{seeds[0]}" + (f"-{seeds[-1]}" if len(seeds) > 1 else ""))
     env = "bipedal_walker" if task == "easy" else "bipedal_walker_hardcore"
     stop = ["solved_return=300", "max_episodes=400"] if task == "easy" else ["max_episodes=1000"]
-    cmd = [sys.executable, "-m", "tqc_jax.run", f"env={env}", "algo=tqc_plus", f"seed={seed}", f"num_envs={envs}",
-           "progress=false", f"run_dir={run_dir}", "eval_every=10000000", "checkpoint_every=10000000", *stop, *extra]
-    if envs > 1:
+    cmd = [sys.executable, "-m", "tqc_jax.run", f"env={env}", "algo=tqc_plus", f"seed={seeds[0]}",
+           f"num_seeds={len(seeds)}", f"num_envs={envs}", "progress=false", f"run_dir={run_dir}",
+           "eval_every=10000000", "checkpoint_every=10000000", *stop, *extra]
+    if envs * len(seeds) > 1:
         cmd.append("env.vectorization=async")
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT)
@@ -78,14 +93,12 @@ def run_ours(task: str, seed: int, budget: float, envs: int, out: Path, extra: l
             proc.wait()
     wall = min(time.perf_counter() - t, budget)  # the checkpoint written after the limit is not counted
     rows = list(csv.DictReader((run_dir / "episodes.csv").open())) if (run_dir / "episodes.csv").exists() else []
-    returns = [float(r["return"]) for r in rows]
-    hit = episodes_to(returns)
-    return dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=envs, status=status, wall_s=wall,
-                episodes=len(returns), env_steps=int(rows[-1]["env_steps"]) if rows else 0,
-                episodes_to_300=hit, wall_s_to_300=float(rows[hit - 1]["wall_s"]) if hit else None,
-                max_return=max(returns, default=None), best_100_mean=best_window_mean(returns),
-                first_episode_300=first_episode_at(returns), best_10_mean=best_window_mean(returns, 10),
-                cmd=" ".join(cmd[1:]))
+    results = []
+    for seed in seeds:
+        mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
+        results.append(dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
+                            status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))
+    return results
 
 
 def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None:
@@ -131,8 +144,11 @@ def report(results: list[dict]) -> str:
     def f(x, fmt="{:.0f}"):
         return fmt.format(x) if isinstance(x, (int, float)) else "–"
 
+    def lanes(r):
+        return f" (lane of {r['lanes']})" if r.get("lanes", 1) > 1 else ""
+
     for r in results:
-        lines.append(f"| {r['impl']} | {r['task']} | {r['seed']} | {r['num_envs']} | {f(r['episodes_to_300'])} | "
+        lines.append(f"| {r['impl']} | {r['task']} | {r['seed']} | {r['num_envs']}{lanes(r)} | {f(r['episodes_to_300'])} | "
                      f"{f(r['wall_s_to_300'])} | {r['episodes']} | {r['env_steps']:,} | {f(r.get('first_episode_300'))} | "
                      f"{f(r['max_return'])} | {f(r.get('best_10_mean'))} | {f(r['best_100_mean'])} | {r['status']} |")
     for impl in sorted({r["impl"] for r in results}):
@@ -153,6 +169,8 @@ def main(argv: list[str]) -> None:
     p.add_argument("--budget-s", type=float, default=100.0, help="wall-clock limit of each run")
     p.add_argument("--envs", type=int, default=1)
     p.add_argument("--parallel", action="store_true", help="ours: run the seeds concurrently (one process each)")
+    p.add_argument("--lanes", action="store_true",
+                   help="ours: run the (consecutive) seeds as vmapped lanes of ONE process (num_seeds)")
     p.add_argument("--device", default="auto", help="sb3: torch device (auto: cuda where available)")
     p.add_argument("--extra", default="", help="more key=value overrides for our runs, separated by ;")
     a = p.parse_args(argv)
@@ -162,19 +180,25 @@ def main(argv: list[str]) -> None:
         return child_sb3(seeds[0], a.budget_s, a.out, a.device)
     results = []
     if a.what in ("easy", "hardcore"):
-        def one(seed: int) -> dict:
-            r = run_ours(a.what, seed, a.budget_s, a.envs, a.out, [x for x in a.extra.split(";") if x])
-            r["concurrent_runs"] = len(seeds) if a.parallel else 1
-            (a.out / f"ours_{a.what}_s{seed}.json").write_text(json.dumps(r, indent=1))
-            print(report([r]).splitlines()[2], flush=True)
-            return r
+        if a.parallel and a.lanes:
+            raise SystemExit("--parallel (a process per seed) and --lanes (all seeds in one process) exclude each other")
 
-        if a.parallel:  # every seed at once, each its own process; the GPU is shared, so is wall-clock
+        def group(group_seeds: list[int]) -> list[dict]:
+            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, [x for x in a.extra.split(";") if x])
+            for r in rs:
+                r["concurrent_runs"] = len(seeds) if a.parallel else 1
+                (a.out / f"ours_{a.what}_s{r['seed']}.json").write_text(json.dumps(r, indent=1))
+                print(report([r]).splitlines()[2], flush=True)
+            return rs
+
+        if a.lanes:  # every seed in one process, vmapped: the GPU's per-call cost is paid once
+            results = group(seeds)
+        elif a.parallel:  # every seed at once, each its own process; the GPU is shared, so is wall-clock
             os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
             with ThreadPoolExecutor(len(seeds)) as pool:
-                results = list(pool.map(one, seeds))
+                results = [r for rs in pool.map(lambda s: group([s]), seeds) for r in rs]
         else:
-            results = [one(seed) for seed in seeds]
+            results = [r for s in seeds for r in group([s])]
     elif a.what == "sb3":
         for seed in seeds:
             cmd = [sys.executable, __file__, "_sb3", "--seeds", str(seed), "--budget-s", str(a.budget_s),

@@ -33,6 +33,7 @@ batch_growth_updates: 0   # ... over this many updates ...
 batch_size_steps: 4       # ... in this many geometric sizes (one compiled update program each)
 max_episodes: null        # stop after this many training episodes
 solved_return: null       # stop once the mean of the last 10 training episode returns reaches this
+num_seeds: 1              # lanes: seeds seed..seed+num_seeds-1 trained at once, vmapped in one process
 
 hydra:
   run:

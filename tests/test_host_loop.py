@@ -228,3 +228,84 @@ def test_on_device_keys_are_refused_for_host_envs_and_back(tmp_path):
         cfg = compose("config", overrides=["env=pendulum", "utd=3.0", f"run_dir={tmp_path / 'y'}"])
     with pytest.raises(ValueError, match="utd=3.0 does not apply to on-device"):
         run(cfg)
+
+
+def _pendulum_cfg(run_dir, seed, *extra):
+    """Pendulum-v1, tiny nets, 500 steps: 250 of uniform warm-up, learning from the first batch of 32."""
+    from hydra import compose, initialize_config_dir
+
+    base = ["env=gym", "env.id=Pendulum-v1", "algo.n_critics=2", "algo.n_quantiles=5", "algo.n_dropped_per_critic=1",
+            "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=2", "buffer_capacity=2000",
+            "total_env_steps=500", "warmup_steps=250", "learning_starts=null", "batch_size=32", "scan_unroll=1",
+            "normalize_obs=false", "eval_every=250", "checkpoint_every=500", f"seed={seed}", f"run_dir={run_dir}",
+            "progress=false", "compilation_cache=null"]
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        return compose("config", overrides=base + list(extra))
+
+
+@pytest.fixture(scope="module")
+def lanes_run(tmp_path_factory):
+    """Seeds 3 and 4 as two lanes of one process, and each seed as its own run."""
+    root = tmp_path_factory.mktemp("lanes")
+    lanes = run(_pendulum_cfg(root / "lanes", 3, "num_seeds=2"))
+    singles = {s: run(_pendulum_cfg(root / f"s{s}", s)) for s in (3, 4)}
+    return lanes, singles
+
+
+def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
+    lanes, singles = lanes_run
+    rows = list(csv.DictReader((lanes / "episodes.csv").open()))
+    assert sorted({int(r["seed"]) for r in rows}) == [3, 4]
+    for seed, single in singles.items():
+        mine = [r for r in rows if int(r["seed"]) == seed]
+        ref = list(csv.DictReader((single / "episodes.csv").open()))
+        assert [int(r["episode"]) for r in mine] == [int(r["episode"]) for r in ref] == [1, 2]  # numbered per seed
+        assert [int(r["env_steps"]) for r in mine] == [int(r["env_steps"]) for r in ref]
+        # episode 1 is all warm-up (uniform actions from the lane's own key, the env seeded as seed's run):
+        # identical; episode 2 is learned from the lane's own buffer, equal up to float rounding of the vmap
+        assert float(mine[0]["return"]) == float(ref[0]["return"])
+        np.testing.assert_allclose([float(r["return"]) for r in mine], [float(r["return"]) for r in ref], rtol=1e-4)
+    # the two seeds differ (each lane has its own keys and envs), and evaluation is per lane plus the mean
+    by_seed = {s: [float(r["return"]) for r in rows if int(r["seed"]) == s] for s in (3, 4)}
+    assert by_seed[3][0] != by_seed[4][0]
+    last = list(csv.DictReader((lanes / "metrics.csv").open()))[-1]
+    for s, single in singles.items():
+        ref = list(csv.DictReader((single / "metrics.csv").open()))[-1]
+        np.testing.assert_allclose(float(last[f"eval_return_mean_s{s}"]), float(ref["eval_return_mean"]), rtol=1e-3)
+    assert float(last["eval_return_mean"]) == pytest.approx(
+        (float(last["eval_return_mean_s3"]) + float(last["eval_return_mean_s4"])) / 2)
+    assert int(last["episodes"]) == len(rows)
+
+
+def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
+    from tqc_jax import load_policy
+    from tqc_jax.run import resume_config
+
+    lanes, singles = lanes_run
+    obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    for lane, seed in enumerate((3, 4)):  # before the resume: lane k's policy is seed 3 + k's run's
+        np.testing.assert_allclose(load_policy(lanes, lane=lane)(obs), load_policy(singles[seed])(obs), atol=1e-4)
+    with pytest.raises(ValueError, match=r"lane=2 is invalid: this run's lanes are 0..1 \(seeds 3..4\)"):
+        load_policy(lanes, lane=2)
+    with pytest.raises(ValueError, match="lane=1 is invalid: this run has one seed"):
+        load_policy(singles[3], lane=1)
+    run(resume_config(lanes, ["total_env_steps=800"]))
+    rows = list(csv.DictReader((lanes / "episodes.csv").open()))
+    for seed in (3, 4):
+        numbers = [int(r["episode"]) for r in rows if int(r["seed"]) == seed]
+        assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) == 3  # 2, then one after the resume
+    metrics = list(csv.DictReader((lanes / "metrics.csv").open()))
+    assert int(metrics[-1]["env_steps"]) == 800 and int(metrics[-1]["updates"]) > int(metrics[1]["updates"])
+
+
+def test_num_seeds_is_validated_and_host_only(tmp_path):
+    from tqc_jax.host_loop import HostConfig
+
+    with pytest.raises(ValueError, match="num_seeds=0 is invalid"):
+        HostConfig(num_seeds=0)
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=["env=pendulum", "num_seeds=3", f"run_dir={tmp_path / 'y'}"])
+    with pytest.raises(ValueError, match="num_seeds=3 does not apply to on-device"):
+        run(cfg)

@@ -27,31 +27,33 @@ import envs
 from tqc_jax import checkpoint
 
 
-def _load(run_dir: Path, num_envs: int):
+def _load(run_dir: Path, num_envs: int, lane: int = 0):
     from omegaconf import OmegaConf
 
-    from tqc_jax.run import build, restore_state
+    from tqc_jax.run import build, load_state
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = num_envs
     trainer, train_cfg, _ = build(cfg)
-    found = checkpoint.latest(run_dir / "checkpoints")
-    if found is None:
-        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
-    state = restore_state(found[1], trainer.init(jax.random.key(train_cfg.seed)), cfg)
-    return cfg, trainer, state, found[0]
+    step, state = load_state(run_dir, cfg, trainer, train_cfg, lane)
+    return cfg, trainer, state, step
 
 
-def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0) -> dict[str, Any]:
+def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0,
+             lane: int = 0) -> dict[str, Any]:
+    """`episodes` deterministic episodes of the newest checkpoint's policy; `lane`: which seed of a host
+    run with lanes (num_seeds > 1), written to evaluation.json (evaluation_lane<k>.json for lane k > 0)."""
     run_dir = Path(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes={episodes!r} is invalid: must be a positive integer")
-    cfg, trainer, state, step = _load(run_dir, episodes)
+    cfg, trainer, state, step = _load(run_dir, episodes, lane)
     result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
     result.update(checkpoint_step=step, episodes=episodes)
+    if lane:
+        result.update(lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)
     if render:
         result["render"] = _render(run_dir, cfg, trainer, state, seed)
-    (run_dir / "evaluation.json").write_text(json.dumps(result, indent=2))
+    (run_dir / ("evaluation.json" if not lane else f"evaluation_lane{lane}.json")).write_text(json.dumps(result, indent=2))
     return result
 
 
@@ -114,9 +116,9 @@ def _write_video(env, states: list, run_dir: Path, height: int = 240, width: int
 
 def main(argv: list[str] | None = None) -> None:
     args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv))
-    unknown = set(args) - {"run_dir", "episodes", "render", "seed"}
+    unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane"}
     if unknown or "run_dir" not in args:
-        raise SystemExit(f"usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0]"
+        raise SystemExit(f"usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0]"
                          f"{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
     saved = Path(args["run_dir"]) / "config.yaml"
     if saved.exists():  # the CLI, not the library function, shares the training run's compiled programs
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> None:
 
         use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
     result = evaluate(args["run_dir"], int(args.get("episodes", 10)),
-                      args.get("render", "false").lower() in ("1", "true", "yes"), int(args.get("seed", 0)))
+                      args.get("render", "false").lower() in ("1", "true", "yes"), int(args.get("seed", 0)),
+                      int(args.get("lane", 0)))
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "
           f"return {result['eval_return_mean']:.1f} ± {result['eval_return_std']:.1f} "
           f"[{result['eval_return_min']:.1f}, {result['eval_return_max']:.1f}], "

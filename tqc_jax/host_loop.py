@@ -14,6 +14,16 @@ TQC+ (the BipedalWalker source), each piece usable alone:
     per size, so at most `batch_size_steps` compilations (`HostTrainer.compiled_batch_sizes`);
   - uniform random actions for the first `warmup_steps`;
   - learning from the moment the buffer holds one (current) batch (`learning_starts=None`).
+
+Seeds as lanes (`num_seeds` = S > 1): S independent runs, seeds `seed`, ..., `seed + S - 1`, in ONE
+process: every array of the state gets a leading lane axis, the jitted step is `vmap`ped over it,
+and the vector env holds S × `num_envs` envs (lane s owns envs s·num_envs ... (s+1)·num_envs − 1).
+A host loop is bound by the per-call cost on the host and by kernel latency, not by the GPU's
+arithmetic, so S lanes cost little more wall-clock than one: a seed sweep at the price of a run.
+Lane s is the run of seed `seed + s` (its keys, its env seeds, its evaluation seeds), except that
+the lanes share one update schedule: they learn in the same vector steps, the update credit
+following the lanes' mean stored transitions (a lane's own count differs only by its reset steps),
+and the batch-size schedule and warm-up follow the slowest lane's env steps.
 """
 
 from __future__ import annotations
@@ -53,6 +63,7 @@ class HostConfig:
     seed: int = 0
     max_episodes: int | None = None  # stop after this many training episodes (e.g. "within 1000 episodes")
     solved_return: float | None = None  # stop once the mean of the last 10 training episodes reaches this
+    num_seeds: int = 1  # lanes: seeds seed .. seed + num_seeds - 1 trained at once in one process (vmapped)
 
     def __post_init__(self) -> None:
         if self.max_episodes is not None and (isinstance(self.max_episodes, bool) or not isinstance(self.max_episodes, int)
@@ -64,7 +75,7 @@ class HostConfig:
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
-                         ("scan_unroll", 1), ("seed", 0)):
+                         ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1)):
             _check_int(name, getattr(self, name), lo)
         for name in ("batch_size_start", "learning_starts"):
             value = getattr(self, name)
@@ -109,14 +120,37 @@ class HostConfig:
 
 
 class HostState(NamedTuple):
+    """With lanes (num_seeds > 1) every array has a leading lane axis, the counters env_steps and
+    episodes too (one per lane); updates and update_credit are the lanes' shared schedule."""
+
     agent: AgentState
     buffer: BufferState
     obs_stats: RunningStats
     key: jax.Array
-    env_steps: jax.Array  # int64 counters, host-side numbers kept as arrays for checkpoints
+    env_steps: jax.Array  # int32 counters, host-side numbers kept as arrays for checkpoints
     updates: jax.Array
     episodes: jax.Array
     update_credit: jax.Array  # float: updates owed (utd × stored transitions − updates done)
+
+
+def initial_key(cfg: HostConfig) -> jax.Array:
+    """The key `HostTrainer.init` takes: key(seed), or with lanes the stacked keys key(seed + s)."""
+    if cfg.num_seeds == 1:
+        return jax.random.key(cfg.seed)
+    return jnp.stack([jax.random.key(cfg.seed + s) for s in range(cfg.num_seeds)])
+
+
+def lane(tree: Any, index: int, cfg: HostConfig) -> Any:
+    """Lane `index` of a lane-stacked pytree (the tree itself without lanes). 0-d leaves are the
+    lanes' shared values (HostState's updates, update_credit) and stay as they are."""
+    if cfg.num_seeds == 1:
+        if index != 0:
+            raise ValueError(f"lane={index} is invalid: this run has one seed (lane 0)")
+        return tree
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < cfg.num_seeds:
+        raise ValueError(f"lane={index!r} is invalid: this run's lanes are 0..{cfg.num_seeds - 1} "
+                         f"(seeds {cfg.seed}..{cfg.seed + cfg.num_seeds - 1})")
+    return jax.tree.map(lambda x: x[index] if np.ndim(x) else x, tree)
 
 
 class HostTrainer(NamedTuple):
@@ -158,7 +192,9 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     def normalizer(stats: RunningStats):
         return stats.normalize if cfg.normalize_obs else (lambda x: x)
 
-    def init(key: jax.Array) -> HostState:
+    lanes = cfg.num_seeds
+
+    def init_one(key: jax.Array) -> HostState:
         key, agent_key = jax.random.split(key)
         return HostState(
             agent=agent.init(agent_key), buffer=buffer.init(cfg.buffer_capacity, example),
@@ -167,11 +203,29 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             episodes=jnp.zeros((), jnp.int32), update_credit=jnp.zeros((), jnp.float32),
         )
 
-    def act(actor_params, stats, obs, key, random):
+    def init(key: jax.Array) -> HostState:
+        """From `initial_key(cfg)`: one key, or with lanes one per lane."""
+        if lanes == 1:
+            return init_one(key)
+        if key.shape != (lanes,):
+            raise ValueError(f"init: with num_seeds={lanes} the key must hold one key per lane, shape ({lanes},); "
+                             f"got {key.shape} (use host_loop.initial_key(cfg))")
+        state = jax.jit(jax.vmap(init_one))(key)
+        return state._replace(updates=state.updates[0], update_credit=state.update_credit[0])
+
+    def act_one(actor_params, stats, obs, key, random):
         policy_key, random_key = jax.random.split(key)
         action = agent.act(actor_params, normalizer(stats)(obs), policy_key)
         uniform = jax.random.uniform(random_key, action.shape, minval=-1.0, maxval=1.0)
         return jnp.where(random, uniform, action)
+
+    def act(actor_params, stats, obs, key, random):
+        """obs (S·num_envs, obs_size) with lanes: each lane acts on its own envs' rows."""
+        if lanes == 1:
+            return act_one(actor_params, stats, obs, key, random)
+        obs = obs.reshape((lanes, -1) + obs.shape[1:])
+        action = jax.vmap(act_one, in_axes=(0, 0, 0, 0, None))(actor_params, stats, obs, key, random)
+        return action.reshape((-1,) + action.shape[2:])
 
     @jax.jit
     def _policy(actor_params, stats, obs):
@@ -193,7 +247,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         where XLA does not put a conditional into a command buffer (CUDA graph), a GPU reads its
         predicate back to the host mid-step and launches the branch kernel by kernel."""
 
-        def step(carry, packed, random):
+        def step_one(carry, packed, random):
             """carry (agent, buffer, stats, key); packed (n, row_size + 1): the rows and the keep-mask column.
             The key is split in here: an eager split on the host would be extra device ops every step."""
             agent_state, buffer_state, stats, key = carry
@@ -204,8 +258,17 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             metrics = {}
             if batch_size is not None:
                 agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
-            action = act(agent_state.actor_params, stats, rows[:, -obs_size:], act_key, random)  # the new obs
+            action = act_one(agent_state.actor_params, stats, rows[:, -obs_size:], act_key, random)  # the new obs
             return (agent_state, buffer_state, stats, key), action, metrics
+
+        def step(carry, packed, random):
+            """With lanes: packed (S·n, row_size + 1), lane s's rows s·n ... (s+1)·n − 1; the action
+            comes back as (S·n, action_size) and the metrics with a lane axis."""
+            if lanes == 1:
+                return step_one(carry, packed, random)
+            carry, action, metrics = jax.vmap(step_one, in_axes=(0, 0, None))(
+                carry, packed.reshape((lanes, -1, packed.shape[-1])), random)
+            return carry, action.reshape((-1, action.shape[-1])), metrics
 
         return jax.jit(step, donate_argnums=0)
 
@@ -258,6 +321,15 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
                 eval_length_mean=float(np.mean(lengths)))
 
 
+def env_seeds(cfg: HostConfig, episodes: np.ndarray) -> int | list[int]:
+    """Seeds for `env.reset`: env i of lane s gets (seed + s) + 7919 · (lane s's episodes so far) + i, so a
+    lane resets its envs as the run of seed + s would, and a resume draws new episodes, not the first
+    ones again. Without lanes the one int gymnasium spreads as base + i."""
+    if cfg.num_seeds == 1:
+        return cfg.seed + 7919 * int(episodes[0])
+    return [cfg.seed + s + 7919 * int(episodes[s]) + i for s in range(cfg.num_seeds) for i in range(cfg.num_envs)]
+
+
 def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostState) -> None:  # noqa: C901
     """From `state` (fresh or restored by `tqc_jax.run.run`), the host loop with the on-device trainer's
     run directory: config.yaml (written by the caller),
@@ -267,6 +339,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     A resume restores the whole state (agent, buffer, normaliser, counters, keys) and continues the
     episode count and both CSVs; the host simulators themselves cannot be checkpointed, so the
     episodes running at the checkpoint are dropped and every env starts a fresh episode.
+
+    With lanes (num_seeds > 1), episodes.csv has a `seed` column and numbers each seed's episodes on
+    their own; metrics.csv has each lane's evaluation (`eval_return_mean_s<seed>`, ...) and the mean
+    over lanes under the plain names; a stop rule (max_episodes, solved_return) waits for every lane.
     """
     import time
     from pathlib import Path
@@ -276,7 +352,12 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
-    env_steps, updates, episodes = int(state.env_steps), int(state.updates), int(state.episodes)
+    lanes, n = hc.num_seeds, hc.num_envs
+    if getattr(env, "num_envs", lanes * n) != lanes * n:
+        raise ValueError(f"the env has {env.num_envs} envs; num_seeds={lanes} x num_envs={n} needs {lanes * n}")
+    lane_steps = np.asarray(state.env_steps, np.int64).reshape(lanes).copy()  # valid transitions per lane
+    lane_episodes = np.asarray(state.episodes, np.int64).reshape(lanes).copy()
+    env_steps, updates = int(lane_steps.min()), int(state.updates)  # the schedule follows the slowest lane
     credit = float(state.update_credit)
     key = state.key
     agent_state, buffer_state, stats = state.agent, state.buffer, state.obs_stats
@@ -287,33 +368,47 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     next_eval = (env_steps // eval_every + 1) * eval_every
     next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
     learning_starts = hc.learning_starts
-    print(f"run_dir {run_dir}: host loop, {hc.num_envs} x {env.env_id}, utd {hc.utd} "
-          f"({hc.updates_per_call} updates per call), batch sizes {list(hc.batch_sizes)}", flush=True)
+    seeds = [hc.seed + s for s in range(lanes)]
+    print(f"run_dir {run_dir}: host loop, {n} x {env.env_id}" + (f" in each of {lanes} lanes (seeds {seeds[0]}.."
+          f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call), "
+          f"batch sizes {list(hc.batch_sizes)}", flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
     t0, last_eval, metrics = time.time(), float("nan"), {}
-    recent: list[float] = []
-    if episodes_path.exists():  # a resumed run: the last-10 mean continues from the file
+    recent: list[list[float]] = [[] for _ in range(lanes)]
+    if episodes_path.exists():  # a resumed run: the last-10 means continue from the file
         import csv
 
-        recent = [float(r["return"]) for r in csv.DictReader(episodes_path.open())][-10:]
-    obs = env.reset(seed=hc.seed + 7919 * episodes)  # a resume draws new episodes, not the first ones again
+        for r in csv.DictReader(episodes_path.open()):
+            s = int(r["seed"]) - hc.seed if lanes > 1 else 0
+            recent[s] = (recent[s] + [float(r["return"])])[-10:]
+    obs = env.reset(seed=env_seeds(hc, lane_episodes))
     eval_seed = hc.seed + 1
-    key, act_key = jax.random.split(key)
+    if lanes == 1:
+        key, act_key = jax.random.split(key)
+    else:  # each lane's key split as its own run's is
+        keys = jax.vmap(jax.random.split)(key)
+        key, act_key = keys[:, 0], keys[:, 1]
     action = np.asarray(trainer.first_action(agent_state.actor_params, stats, jnp.asarray(obs), act_key,
                                              env_steps < hc.warmup_steps))
     carry = (agent_state, buffer_state, stats, key)
-    packed = np.empty((hc.num_envs, trainer.row_size + 1), np.float32)
+    packed = np.empty((lanes * n, trainer.row_size + 1), np.float32)
     # where a vector step's wall time goes, summed since the last metrics row (written there as shares):
     # the host simulators, handing the jitted step to the device, and waiting for the action back
     phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
     t_row = time.perf_counter()
 
+    def counters(values: np.ndarray) -> jax.Array:
+        return jnp.asarray(values[0] if lanes == 1 else values, jnp.int32)
+
     def current_state() -> tuple[int, HostState]:
         """(env steps, the whole HostState) as of the last completed vector step: what a checkpoint holds."""
         agent_state, buffer_state, stats, key = carry
-        return env_steps, HostState(agent_state, buffer_state, stats, key, jnp.asarray(env_steps, jnp.int32),
-                                    jnp.asarray(updates, jnp.int32), jnp.asarray(episodes, jnp.int32),
+        return env_steps, HostState(agent_state, buffer_state, stats, key, counters(lane_steps),
+                                    jnp.asarray(updates, jnp.int32), counters(lane_episodes),
                                     jnp.asarray(credit, jnp.float32))
+
+    def lanes_done(rule) -> bool:
+        return all(rule(s) for s in range(lanes))
 
     interrupt = DeferredInterrupt().install()
     try:
@@ -328,8 +423,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             fill_packed(packed, obs, action, step, hc.reward_scale)
             t_b = time.perf_counter()
             phase["t_env"] += t_b - t_a
-            stored = int(step["valid"].sum())
-            env_steps += stored
+            stored_per_lane = step["valid"].reshape(lanes, n).sum(axis=1)
+            lane_steps += stored_per_lane
+            env_steps = int(lane_steps.min())
+            stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
             batch_size = hc.batch_size_at(updates)
             ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
             if ready:
@@ -344,11 +441,15 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             if learn_now:
                 updates += hc.updates_per_call
                 metrics = step_metrics
-            for r, length in zip(step["episode_returns"], step["episode_lengths"]):
-                episodes += 1
-                recent = (recent + [float(r)])[-10:]
-                _append_csv(episodes_path, {"episode": episodes, "env_steps": env_steps, "return": float(r),
-                                            "length": int(length), "return_mean_last_10": float(np.mean(recent)),
+            ended = np.flatnonzero(step["terminated"] | step["truncated"])  # env order, as episode_returns
+            for i, r, length in zip(ended, step["episode_returns"], step["episode_lengths"]):
+                s = int(i) // n
+                lane_episodes[s] += 1
+                recent[s] = (recent[s] + [float(r)])[-10:]
+                _append_csv(episodes_path, {**({"seed": seeds[s]} if lanes > 1 else {}),
+                                            "episode": int(lane_episodes[s]), "env_steps": int(lane_steps[s]),
+                                            "return": float(r), "length": int(length),
+                                            "return_mean_last_10": float(np.mean(recent[s])),
                                             "wall_s": time.time() - t0})
             obs = step["next_obs"]
             t_b = time.perf_counter()
@@ -357,18 +458,37 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             agent_state, buffer_state, stats, key = carry
             if progress is not None and progress.due():
                 progress.show(env_steps, last_eval)
-            stop = ((hc.max_episodes is not None and episodes >= hc.max_episodes)
-                    or (hc.solved_return is not None and len(recent) == 10 and np.mean(recent) >= hc.solved_return))
+            stop = ((hc.max_episodes is not None and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes))
+                    or (hc.solved_return is not None
+                        and lanes_done(lambda s: len(recent[s]) == 10 and np.mean(recent[s]) >= hc.solved_return)))
             finished = env_steps >= hc.total_env_steps or stop
             if env_steps >= next_eval or env_steps >= next_checkpoint or finished:
-                row = {**_scalars(metrics), "env_steps": env_steps, "updates": updates, "episodes": episodes,
-                       "batch_size": hc.batch_size_at(updates), "wall_s": time.time() - t0}
+                if lanes > 1:  # the mean over lanes
+                    row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
+                else:
+                    row = _scalars(metrics)
+                row = {**row, "env_steps": env_steps, "updates": updates,
+                       "episodes": int(lane_episodes.sum()), "batch_size": hc.batch_size_at(updates),
+                       "wall_s": time.time() - t0}
                 span = max(time.perf_counter() - t_row, 1e-9)
                 row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
                 phase = dict.fromkeys(phase, 0.0)
+                if lanes > 1:  # name the lanes where a loss went non-finite (the lanes' mean shows only that one did)
+                    from tqc_jax.run import NonFiniteError
+
+                    for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):
+                        values = np.asarray(metrics.get(k_, 0.0), np.float64).reshape(lanes, -1)
+                        bad = [seeds[s] for s in range(lanes) if not np.all(np.isfinite(values[s]))]
+                        if bad:
+                            raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
+                                                 f"{bad}; the run stopped")
                 _check_finite(env_steps, row, obs)
                 if env_steps >= next_eval or finished:
-                    row.update(evaluate(trainer, eval_env, agent_state, stats, eval_seed + env_steps))
+                    results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
+                                        eval_seed + s + env_steps) for s in range(lanes)]
+                    row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
+                    if lanes > 1:
+                        row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
                     last_eval = row["eval_return_mean"]
                     next_eval = (env_steps // eval_every + 1) * eval_every
                 _append_csv(csv_path, row)
@@ -384,9 +504,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                     progress.show(env_steps, last_eval, newline=True)
                 t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
             if stop:
-                print(f"stopped at {episodes} episodes, {env_steps} env steps: "
-                      + ("max_episodes reached" if hc.max_episodes is not None and episodes >= hc.max_episodes
-                         else f"mean of the last 10 episode returns {np.mean(recent):.1f} >= solved_return"), flush=True)
+                means = ", ".join(f"{np.mean(r_):.1f}" for r_ in recent)
+                print(f"stopped at {int(lane_episodes.sum())} episodes, {env_steps} env steps: "
+                      + ("max_episodes reached" if hc.max_episodes is not None
+                         and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes)
+                         else f"mean of the last 10 episode returns {means} >= solved_return"), flush=True)
                 break
     except KeyboardInterrupt:
         save_on_interrupt(run_dir, current_state, cfg)

@@ -90,7 +90,7 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any):
     host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     env_cfg = dict(cfg["env"])
     name = env_cfg.pop("name")
-    env = gym_envs.make_gym(name, host_cfg.num_envs, seed=host_cfg.seed, **env_cfg)
+    env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg)
     eval_env = gym_envs.make_gym(name, cfg.get("eval_envs", 16), seed=host_cfg.seed + 1, **env_cfg)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_host_trainer(env.observation_size, env.action_size, agent, host_cfg)
@@ -128,13 +128,16 @@ def _free_memory_bytes() -> tuple[int | None, str]:
 def _check_buffer_fits(train_cfg: TrainConfig, obs_size: int, action_size: int) -> None:
     """Refuse, before anything is allocated, a replay buffer that would not fit (80% of what is free)."""
     example = (np.zeros(obs_size), np.zeros(action_size), np.zeros(()), np.zeros(()), np.zeros(obs_size))
-    need = buffer.size_bytes(train_cfg.buffer_capacity, example)
+    lanes = getattr(train_cfg, "num_seeds", 1)  # the host loop's lanes: one buffer each
+    need = buffer.size_bytes(train_cfg.buffer_capacity, example) * lanes
     free, where = _free_memory_bytes()
     if free is not None and need > 0.8 * free:
         raise ValueError(
-            f"buffer_capacity={train_cfg.buffer_capacity} needs {need / 1e9:.2f} GB for the replay buffer "
-            f"({need // train_cfg.buffer_capacity} bytes per transition); {free / 1e9:.2f} GB of {where} are free "
-            f"and at most 80% may go to the buffer: lower buffer_capacity"
+            f"buffer_capacity={train_cfg.buffer_capacity} needs {need / 1e9:.2f} GB for the replay buffer"
+            + (f"s of num_seeds={lanes} lanes" if lanes > 1 else "")
+            + f" ({need // train_cfg.buffer_capacity // lanes} bytes per transition); {free / 1e9:.2f} GB of {where} "
+            f"are free and at most 80% may go to the buffer: lower buffer_capacity"
+            + (" or num_seeds" if lanes > 1 else "")
         )
 
 
@@ -196,7 +199,7 @@ def run(cfg: Any) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         _write_config(run_dir / "config.yaml", cfg)
-    key = jax.random.key(train_cfg.seed)
+    key = initial_key(train_cfg)
     if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
         trainer = compile_concurrently(trainer, key)
     state = trainer.init(key)
@@ -423,17 +426,38 @@ def _tensorboard(path: Path):
     return SummaryWriter(str(path))
 
 
-def load_policy(run_dir: str | Path):
-    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint."""
+def initial_key(train_cfg: Any) -> jax.Array:
+    """The key a trainer's `init` takes: key(seed); a host loop with lanes takes one per lane."""
+    if isinstance(train_cfg, HostConfig):
+        return host_loop.initial_key(train_cfg)
+    return jax.random.key(train_cfg.seed)
+
+
+def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0) -> tuple[int, Any]:
+    """(step, state) of a run's newest checkpoint; of a host run with lanes, lane `lane`'s state (the
+    run of seed `seed + lane`), shaped as a one-seed run's."""
+    found = checkpoint.latest(run_dir / "checkpoints")
+    if found is None:
+        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
+    if isinstance(train_cfg, HostConfig):
+        host_loop.lane(None, lane, train_cfg)  # an invalid lane fails before the restore
+    elif lane != 0:
+        raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
+    state = restore_state(found[1], trainer.init(initial_key(train_cfg)), cfg)
+    if isinstance(train_cfg, HostConfig):
+        state = host_loop.lane(state, lane, train_cfg)
+    return found[0], state
+
+
+def load_policy(run_dir: str | Path, lane: int = 0):
+    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
+    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`)."""
     from omegaconf import OmegaConf
 
     run_dir = Path(run_dir)
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     trainer, train_cfg, _ = build(cfg)
-    found = checkpoint.latest(run_dir / "checkpoints")
-    if found is None:
-        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
-    state = restore_state(found[1], trainer.init(jax.random.key(train_cfg.seed)), cfg)
+    _, state = load_state(run_dir, cfg, trainer, train_cfg, lane)
     actor_params, stats = state.agent.actor_params, state.obs_stats
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
