@@ -12,6 +12,7 @@ action to come back (wait: the device's work and the transfer). With `--envs 16`
 vector step). Each library runs in its own child process.
 
     python benchmarks/host_loop_throughput.py --out $OUT              # GPU machine, about 4 minutes
+    python benchmarks/host_loop_throughput.py --only ours --lanes 5 --out $OUT   # + 5 vmapped seed lanes of 1 env
     python benchmarks/host_loop_throughput.py --quick --out /tmp/h    # CPU smoke test, numbers mean nothing
 """
 
@@ -31,7 +32,7 @@ CONFIGS = {
 }
 
 
-def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path) -> dict:
+def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes: int = 1) -> dict:
     import csv
 
     from hydra import compose, initialize_config_dir
@@ -44,7 +45,8 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path) -> dic
                  "warmup_steps=256", "learning_starts=256", "batch_size=256", f"eval_every={warm}",
                  f"checkpoint_every={10 * total}", "eval_envs=1", "normalize_obs=false", "progress=false",
                  f"algo.n_critics={c['n_critics']}", f"algo.critic_hidden={c['critic_hidden']}".replace(" ", ""),
-                 "algo.n_quantiles=25", "algo.n_dropped_per_critic=2", f"run_dir={out / f'ours_{cfg}_{num_envs}'}"]
+                 "algo.n_quantiles=25", "algo.n_dropped_per_critic=2", f"num_seeds={lanes}",
+                 f"run_dir={out / (f'ours_{cfg}_{num_envs}' + (f'_lanes{lanes}' if lanes > 1 else ''))}"]
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
         run_dir = run(compose("config", overrides=overrides))
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
@@ -57,7 +59,8 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path) -> dic
     dupd = int(last["updates"]) - int(first["updates"])
     # the host loop's own split of its last logging span: host simulators / dispatch / wait for the action
     shares = {k: float(last[k]) for k in ("env_share", "dispatch_share", "wait_share") if last.get(k) not in (None, "")}
-    return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, updates_per_s=dupd / dt,
+    # with lanes, env_steps and updates are each lane's: updates/s is per lane (the lanes' total is x lanes)
+    return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, lanes=lanes, updates_per_s=dupd / dt,
                 env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals),
                 **shares)
 
@@ -104,46 +107,51 @@ def main(argv: list[str]) -> None:
     p.add_argument("--only", default="ours,sb3,sbx")
     p.add_argument("--configs", default="a,b")
     p.add_argument("--envs", type=int, default=16, help="ours: a second run at this many envs (0: none)")
+    p.add_argument("--lanes", type=int, default=0,
+                   help="ours: a third run, 1 env in each of this many vmapped seed lanes (num_seeds; 0: none)")
     p.add_argument("--warm", type=int, default=1000)
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--_child", nargs=3, help=argparse.SUPPRESS)
+    p.add_argument("--_child", nargs=4, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     if a.quick:
         a.warm, a.steps = 400, 300
     if a._child:
-        lib, cfg, n = a._child
-        result = child_ours(cfg, int(n), a.warm, a.steps, a.out) if lib == "ours" else child_peer(lib, cfg, a.warm, a.steps)
+        lib, cfg, n, lanes = a._child
+        result = (child_ours(cfg, int(n), a.warm, a.steps, a.out, int(lanes)) if lib == "ours"
+                  else child_peer(lib, cfg, a.warm, a.steps))
         import jax
 
         result.update(device=str(jax.devices()[0].device_kind), date=time.strftime("%Y-%m-%d"), warm=a.warm)
-        (a.out / f"host_{lib}_{cfg}_{n}.json").write_text(json.dumps(result, indent=1))
+        (a.out / f"host_{lib}_{cfg}_{n}_{lanes}.json").write_text(json.dumps(result, indent=1))
         return
     jobs = []
     for lib in a.only.split(","):
         for cfg in a.configs.split(","):
-            jobs.append((lib, cfg, 1))
+            jobs.append((lib, cfg, 1, 1))
             if lib == "ours" and a.envs:
-                jobs.append((lib, cfg, a.envs))
+                jobs.append((lib, cfg, a.envs, 1))
+            if lib == "ours" and a.lanes > 1:
+                jobs.append((lib, cfg, 1, a.lanes))
     results = []
-    for lib, cfg, n in jobs:
+    for lib, cfg, n, lanes in jobs:
         cmd = [sys.executable, __file__, "--out", str(a.out), "--warm", str(a.warm), "--steps", str(a.steps),
-               "--_child", lib, cfg, str(n)] + (["--quick"] if a.quick else [])
+               "--_child", lib, cfg, str(n), str(lanes)] + (["--quick"] if a.quick else [])
         rc = subprocess.run(cmd, cwd=ROOT).returncode
-        path = a.out / f"host_{lib}_{cfg}_{n}.json"
+        path = a.out / f"host_{lib}_{cfg}_{n}_{lanes}.json"
         if path.exists():
             results.append(json.loads(path.read_text()))
         else:
             print(f"{lib} {cfg} {n}: failed (rc {rc})", flush=True)
-    lines = ["| impl | cfg | envs | updates/s | env steps/s | timed s | host env / dispatch / wait |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| impl | cfg | envs | lanes | updates/s (per lane) | env steps/s (per lane) | timed s | "
+             "host env / dispatch / wait |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
         split = (" / ".join(f"{r[k]:.0%}" for k in ("env_share", "dispatch_share", "wait_share"))
                  if "wait_share" in r else "–")
-        lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r['updates_per_s']:,.0f} | "
+        lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r.get('lanes', 1)} | {r['updates_per_s']:,.0f} | "
                      f"{r['env_steps_per_s']:,.0f} | {r['timed_s']:.1f} | {split} |")
-    by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results}
+    by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results if r.get("lanes", 1) == 1}
     for cfg in a.configs.split(","):
         ours = by.get(("tqc_jax", cfg, 1))
         for peer in ("sb3-contrib", "SBX"):
