@@ -5,6 +5,7 @@ hyper-parameters for the env (hyperparams/tqc.yml), and the Hardcore's best 100-
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --budget-s 100 --out $OUT     # ours, per seed
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --parallel --budget-s 500 --out $OUT  # all at once
     python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s 500 --out $OUT     # one process, vmapped
+    python benchmarks/bipedal_walker.py easy --seeds 0,1,2 --lanes --settings "gamma=0.99,0.98;tau=0.005,0.02" ...  # a search
     python benchmarks/bipedal_walker.py sb3 --seeds 0 --budget-s 300 --out $OUT             # RL Zoo TQC
     python benchmarks/bipedal_walker.py hardcore --seeds 0 --budget-s 560 --envs 8 --out $OUT
     python benchmarks/bipedal_walker.py report DIR [DIR ...]                                 # the table
@@ -66,8 +67,29 @@ def episode_stats(rows: list[dict]) -> dict:
                 best_10_mean=best_window_mean(returns, 10))
 
 
-def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, extra: list[str]) -> list[dict]:
-    """One process: one seed, or several consecutive seeds as vmapped lanes (`num_seeds`); a result per seed."""
+def parse_settings(text: str) -> list[dict[str, float]]:
+    """"gamma=0.99,0.98;tau=0.005,0.02" -> [{gamma: 0.99, tau: 0.005}, {gamma: 0.98, tau: 0.02}]."""
+    columns = {}
+    for part in (p for p in text.split(";") if p.strip()):
+        name, _, values = part.partition("=")
+        columns[name.strip()] = [float(v) for v in values.split(",")]
+    lengths = {len(v) for v in columns.values()}
+    if len(lengths) != 1:
+        raise SystemExit(f"--settings {text!r}: every name needs the same number of values, got {columns}")
+    return [{k: v[i] for k, v in columns.items()} for i in range(lengths.pop())]
+
+
+def lane_overrides(settings: list[dict[str, float]], seeds_per_setting: int) -> str:
+    """The Hydra override giving lane l the settings of setting l // seeds_per_setting."""
+    names = list(settings[0])
+    lists = {k: [s[k] for s in settings for _ in range(seeds_per_setting)] for k in names}
+    return "lane_hparams={" + ",".join(f"{k}:[{','.join(repr(v) for v in vs)}]" for k, vs in lists.items()) + "}"
+
+
+def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, extra: list[str],
+             settings: list[dict[str, float]] | None = None) -> list[dict]:
+    """One process: one seed, or several consecutive seeds as vmapped lanes (`num_seeds`); a result per seed.
+    With `settings` (K of them), the lanes are K blocks of len(seeds) // K, block i with setting i."""
     if len(seeds) > 1 and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise SystemExit(f"--lanes needs consecutive seeds (lane s is seed first + s); got {seeds}")
     run_dir = out / (f"ours_{task}_s{seeds[0]}" + (f"-{seeds[-1]}" if len(seeds) > 1 else ""))
@@ -94,10 +116,11 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     wall = min(time.perf_counter() - t, budget)  # the checkpoint written after the limit is not counted
     rows = list(csv.DictReader((run_dir / "episodes.csv").open())) if (run_dir / "episodes.csv").exists() else []
     results = []
-    for seed in seeds:
+    for i, seed in enumerate(seeds):
         mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
+        setting = settings[i // (len(seeds) // len(settings))] if settings else None
         results.append(dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
-                            status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))
+                            setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))
     return results
 
 
@@ -151,12 +174,21 @@ def report(results: list[dict]) -> str:
         lines.append(f"| {r['impl']} | {r['task']} | {r['seed']} | {r['num_envs']}{lanes(r)} | {f(r['episodes_to_300'])} | "
                      f"{f(r['wall_s_to_300'])} | {r['episodes']} | {r['env_steps']:,} | {f(r.get('first_episode_300'))} | "
                      f"{f(r['max_return'])} | {f(r.get('best_10_mean'))} | {f(r['best_100_mean'])} | {r['status']} |")
-    for impl in sorted({r["impl"] for r in results}):
-        hits = [r["episodes_to_300"] for r in results if r["impl"] == impl and r["task"] == "easy"]
+    groups = {}
+    for r in results:
+        groups.setdefault((r["impl"], json.dumps(r.get("setting"), sort_keys=True)), []).append(r)
+    for (impl, setting), rs in sorted(groups.items()):
+        label = impl + (f" {setting}" if setting != "null" else "")
+        hits = [r["episodes_to_300"] for r in rs if r["task"] == "easy"]
         if hits:
             solved = [h for h in hits if h is not None]
-            lines.append(f"- {impl}, easy: {len(solved)}/{len(hits)} seeds reached 300; episodes median "
-                         f"{np.median(solved) if solved else '–'}, range {min(solved, default='–')}–{max(solved, default='–')}")
+            best10 = [r["best_10_mean"] for r in rs if r.get("best_10_mean") is not None]
+            lines.append(f"- {label}, easy: {len(solved)}/{len(hits)} seeds reached 300; episodes median "
+                         f"{np.median(solved) if solved else '–'}, range {min(solved, default='–')}–{max(solved, default='–')}"
+                         + (f"; best 10-episode mean median {np.median(best10):.0f}" if best10 else ""))
+        best100 = [r["best_100_mean"] for r in rs if r["task"] == "hardcore" and r.get("best_100_mean") is not None]
+        if best100:
+            lines.append(f"- {label}, hardcore: best 100-episode mean {max(best100):.0f}")
     return "\n".join(lines)
 
 
@@ -171,6 +203,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--parallel", action="store_true", help="ours: run the seeds concurrently (one process each)")
     p.add_argument("--lanes", action="store_true",
                    help="ours: run the (consecutive) seeds as vmapped lanes of ONE process (num_seeds)")
+    p.add_argument("--settings", default="",
+                   help="ours, with --lanes: a search, e.g. 'gamma=0.99,0.98;tau=0.005,0.02' (setting i takes the "
+                        "i-th value of each); each setting gets len(--seeds) lanes with seeds of their own")
     p.add_argument("--device", default="auto", help="sb3: torch device (auto: cuda where available)")
     p.add_argument("--extra", default="", help="more key=value overrides for our runs, separated by ;")
     a = p.parse_args(argv)
@@ -183,8 +218,17 @@ def main(argv: list[str]) -> None:
         if a.parallel and a.lanes:
             raise SystemExit("--parallel (a process per seed) and --lanes (all seeds in one process) exclude each other")
 
+        extra, settings = [x for x in a.extra.split(";") if x], None
+        if a.settings:  # a search: every setting on every seed count, all lanes of one process
+            if not a.lanes:
+                raise SystemExit("--settings needs --lanes (the settings are traced per lane)")
+            settings = parse_settings(a.settings)
+            per = len(seeds)
+            seeds = list(range(seeds[0], seeds[0] + per * len(settings)))
+            extra.append(lane_overrides(settings, per))
+
         def group(group_seeds: list[int]) -> list[dict]:
-            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, [x for x in a.extra.split(";") if x])
+            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings)
             for r in rs:
                 r["concurrent_runs"] = len(seeds) if a.parallel else 1
                 (a.out / f"ours_{a.what}_s{r['seed']}.json").write_text(json.dumps(r, indent=1))

@@ -34,6 +34,7 @@ batch_size_steps: 4       # ... in this many geometric sizes (one compiled updat
 max_episodes: null        # stop after this many training episodes
 solved_return: null       # stop once the mean of the last 10 training episode returns reaches this
 num_seeds: 1              # lanes: seeds seed..seed+num_seeds-1 trained at once, vmapped in one process
+lane_hparams: null        # lanes' own settings, one value per lane: {gamma: [0.99, 0.98], critic_lr: [3e-4, 7e-4]}
 
 hydra:
   run:

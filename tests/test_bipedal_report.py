@@ -23,3 +23,23 @@ def test_episode_statistics():
     solved = [0.0] * 5 + [310.0] * 10
     assert bw.episodes_to(solved) == 15 and bw.first_episode_at(solved) == 6
     assert bw.first_episode_at([1.0, 2.0]) is None
+
+
+def test_a_search_gives_each_block_of_lanes_its_setting():
+    from hydra import compose, initialize_config_dir
+
+    settings = bw.parse_settings("gamma=0.99,0.98;critic_lr=3e-4,7.3e-4")
+    assert settings == [{"gamma": 0.99, "critic_lr": 3e-4}, {"gamma": 0.98, "critic_lr": 7.3e-4}]
+    override = bw.lane_overrides(settings, seeds_per_setting=3)
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=["env=bipedal_walker", "num_seeds=6", override])
+    assert list(cfg.lane_hparams.gamma) == [0.99] * 3 + [0.98] * 3
+    assert list(cfg.lane_hparams.critic_lr) == [3e-4] * 3 + [7.3e-4] * 3
+    from tqc_jax.host_loop import HostConfig
+
+    hc = HostConfig(num_seeds=6, lane_hparams=dict(cfg.lane_hparams))
+    assert dict(hc.lane_hparams)["gamma"] == (0.99, 0.99, 0.99, 0.98, 0.98, 0.98)
+    import pytest
+
+    with pytest.raises(SystemExit, match="every name needs the same number of values"):
+        bw.parse_settings("gamma=0.99,0.98;tau=0.005")

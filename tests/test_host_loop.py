@@ -309,3 +309,39 @@ def test_num_seeds_is_validated_and_host_only(tmp_path):
         cfg = compose("config", overrides=["env=pendulum", "num_seeds=3", f"run_dir={tmp_path / 'y'}"])
     with pytest.raises(ValueError, match="num_seeds=3 does not apply to on-device"):
         run(cfg)
+
+
+def test_lane_hparams_give_each_lane_its_own_traced_settings():
+    """Lane 1 of lanes with gamma [0.99, 0.5] learns as a one-seed learner configured with gamma 0.5."""
+    import jax
+
+    from tqc_jax.config import TQCConfig
+    from tqc_jax.host_loop import HostConfig, initial_key, lane, make_host_trainer
+    from tqc_jax.tqc import make_tqc
+
+    small = dict(n_critics=2, n_quantiles=5, n_dropped_per_critic=1, critic_hidden=(16,), actor_hidden=(16,))
+    kw = dict(batch_size=8, buffer_capacity=64, warmup_steps=0, learning_starts=0, scan_unroll=1, utd=2.0)
+    lanes_cfg = HostConfig(seed=5, num_seeds=2, lane_hparams={"gamma": [0.99, 0.5], "critic_lr": [3e-4, 1e-3]}, **kw)
+    lanes = make_host_trainer(3, 1, make_tqc(TQCConfig(**small), 3, 1), lanes_cfg)
+    one_cfg = HostConfig(seed=6, **kw)
+    one = make_host_trainer(3, 1, make_tqc(TQCConfig(**small, gamma=0.5, critic_lr=1e-3), 3, 1), one_cfg)
+    a, b = lanes.init(initial_key(lanes_cfg)), one.init(initial_key(one_cfg))
+    np.testing.assert_allclose(a.agent.hparams.gamma, [0.99, 0.5])
+    np.testing.assert_allclose(a.agent.hparams.tau, [0.005, 0.005])  # the others keep the config's value
+    rows = np.random.default_rng(0).normal(size=(16, lanes.row_size + 1)).astype(np.float32)
+    rows[:, -1] = 1.0
+    carry_a = (a.agent, a.buffer, a.obs_stats, a.key)
+    carry_b = (b.agent, b.buffer, b.obs_stats, b.key)
+    for t in range(4):  # rows 2t, 2t+1 to the two lanes; lane 1's rows to the one-seed learner
+        carry_a, _, _ = lanes.step(carry_a, rows[2 * t:2 * t + 2], False, t >= 2, 8)
+        carry_b, _, _ = one.step(carry_b, rows[2 * t + 1:2 * t + 2], False, t >= 2, 8)
+    got, want = lane(carry_a[0], 1, lanes_cfg), carry_b[0]
+    assert int(got.step) == int(want.step) == 4
+    for x, y in zip(jax.tree.leaves(got.critic_params), jax.tree.leaves(want.critic_params)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9\] is invalid: must be a list of num_seeds=2"):
+        HostConfig(num_seeds=2, lane_hparams={"gamma": [0.9]})
+    with pytest.raises(ValueError, match="lane_hparams has unknown key 'lr'"):
+        HostConfig(num_seeds=2, lane_hparams={"lr": [0.1, 0.2]})
+    with pytest.raises(ValueError, match="it needs num_seeds >= 2 lanes"):
+        HostConfig(lane_hparams={"gamma": [0.9]})

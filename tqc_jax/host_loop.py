@@ -24,6 +24,8 @@ Lane s is the run of seed `seed + s` (its keys, its env seeds, its evaluation se
 the lanes share one update schedule: they learn in the same vector steps, the update credit
 following the lanes' mean stored transitions (a lane's own count differs only by its reset steps),
 and the batch-size schedule and warm-up follow the slowest lane's env steps.
+`lane_hparams` gives lanes their own traced settings (gamma, tau, learning rates, target entropy,
+atoms dropped): a hyper-parameter search over those in the same one process.
 """
 
 from __future__ import annotations
@@ -64,6 +66,9 @@ class HostConfig:
     max_episodes: int | None = None  # stop after this many training episodes (e.g. "within 1000 episodes")
     solved_return: float | None = None  # stop once the mean of the last 10 training episodes reaches this
     num_seeds: int = 1  # lanes: seeds seed .. seed + num_seeds - 1 trained at once in one process (vmapped)
+    # lanes with their own traced settings (HParams fields: gamma, tau, actor_lr, critic_lr, alpha_lr,
+    # target_entropy, n_dropped_per_critic): name -> one value per lane, e.g. {"gamma": [0.99, 0.98]}
+    lane_hparams: Any = None
 
     def __post_init__(self) -> None:
         if self.max_episodes is not None and (isinstance(self.max_episodes, bool) or not isinstance(self.max_episodes, int)
@@ -90,6 +95,24 @@ class HostConfig:
                 raise ValueError(f"{name}={value!r} is invalid: must be a finite number > 0")
         if not isinstance(self.normalize_obs, bool):
             raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
+        if self.lane_hparams is not None:
+            from tqc_jax.agent import HParams
+
+            items = dict(self.lane_hparams)
+            if self.num_seeds < 2 or not items:
+                raise ValueError(f"lane_hparams={items!r} is invalid: it needs num_seeds >= 2 lanes and at least "
+                                 f"one setting (num_seeds={self.num_seeds})")
+            for name, values in items.items():
+                if name not in HParams._fields:
+                    raise ValueError(f"lane_hparams has unknown key {name!r}: allowed are {list(HParams._fields)}")
+                values = list(values) if hasattr(values, "__iter__") and not isinstance(values, str) else values
+                if (not isinstance(values, list) or len(values) != self.num_seeds
+                        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                   for v in values)):
+                    raise ValueError(f"lane_hparams.{name}={values!r} is invalid: must be a list of num_seeds="
+                                     f"{self.num_seeds} finite numbers, one per lane")
+            object.__setattr__(self, "lane_hparams",
+                               tuple((k, tuple(float(v) for v in items[k])) for k in sorted(items)))
         if self.buffer_capacity < self.num_envs:
             raise ValueError(f"buffer_capacity={self.buffer_capacity} is invalid: must be >= num_envs={self.num_envs}")
 
@@ -211,6 +234,13 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             raise ValueError(f"init: with num_seeds={lanes} the key must hold one key per lane, shape ({lanes},); "
                              f"got {key.shape} (use host_loop.initial_key(cfg))")
         state = jax.jit(jax.vmap(init_one))(key)
+        if cfg.lane_hparams:  # each lane's own settings, traced leaves of its state
+            hp = state.agent.hparams
+            missing = [k for k, _ in cfg.lane_hparams if getattr(hp, k) is None]
+            if missing:
+                raise ValueError(f"lane_hparams {missing} do not apply to this algorithm (its state has no such setting)")
+            hp = hp._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in cfg.lane_hparams})
+            state = state._replace(agent=state.agent._replace(hparams=hp))
         return state._replace(updates=state.updates[0], update_credit=state.update_credit[0])
 
     def act_one(actor_params, stats, obs, key, random):
@@ -371,7 +401,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     seeds = [hc.seed + s for s in range(lanes)]
     print(f"run_dir {run_dir}: host loop, {n} x {env.env_id}" + (f" in each of {lanes} lanes (seeds {seeds[0]}.."
           f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call), "
-          f"batch sizes {list(hc.batch_sizes)}", flush=True)
+          f"batch sizes {list(hc.batch_sizes)}"
+          + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
     t0, last_eval, metrics = time.time(), float("nan"), {}
     recent: list[list[float]] = [[] for _ in range(lanes)]
