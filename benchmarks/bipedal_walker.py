@@ -67,12 +67,23 @@ def episode_stats(rows: list[dict]) -> dict:
                 best_10_mean=best_window_mean(returns, 10))
 
 
+def own_stop(rows: list[dict], task: str) -> list[dict]:
+    """A seed's episodes up to where its own run would have stopped: `max_episodes` (400 easy, 1000
+    hardcore), or on easy the episode whose last-10 mean first reached 300 (solved_return)."""
+    rows = rows[:400 if task == "easy" else 1000]
+    hit = episodes_to([float(r["return"]) for r in rows]) if task == "easy" else None
+    return rows[:hit] if hit else rows
+
+
 def parse_settings(text: str) -> list[dict[str, float]]:
     """"gamma=0.99,0.98;tau=0.005,0.02" -> [{gamma: 0.99, tau: 0.005}, {gamma: 0.98, tau: 0.02}]."""
     columns = {}
     for part in (p for p in text.split(";") if p.strip()):
         name, _, values = part.partition("=")
-        columns[name.strip()] = [float(v) for v in values.split(",")]
+        try:
+            columns[name.strip()] = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise SystemExit(f"--settings {text!r}: {part!r} must be NAME=NUMBER,NUMBER,...") from None
     lengths = {len(v) for v in columns.values()}
     if len(lengths) != 1:
         raise SystemExit(f"--settings {text!r}: every name needs the same number of values, got {columns}")
@@ -118,6 +129,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     results = []
     for i, seed in enumerate(seeds):
         mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
+        mine = own_stop(mine, task)  # lanes train on until every lane stops: count each as its own run would
         setting = settings[i // (len(seeds) // len(settings))] if settings else None
         results.append(dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
                             setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))

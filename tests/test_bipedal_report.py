@@ -43,3 +43,10 @@ def test_a_search_gives_each_block_of_lanes_its_setting():
 
     with pytest.raises(SystemExit, match="every name needs the same number of values"):
         bw.parse_settings("gamma=0.99,0.98;tau=0.005")
+
+
+def test_a_lane_is_counted_as_its_own_run_would_stop():
+    rows = [{"return": str(r)} for r in [0.0] * 5 + [310.0] * 20]  # solved at episode 15, trained on to 25
+    assert len(bw.own_stop(rows, "easy")) == 15
+    assert len(bw.own_stop([{"return": "0"}] * 450, "easy")) == 400  # max_episodes=400
+    assert len(bw.own_stop([{"return": "400"}] * 1200, "hardcore")) == 1000  # no solved rule on hardcore

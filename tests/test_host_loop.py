@@ -231,21 +231,22 @@ def test_on_device_keys_are_refused_for_host_envs_and_back(tmp_path):
 
 
 def _pendulum_cfg(run_dir, seed, *extra):
-    """Pendulum-v1, tiny nets, 500 steps: 250 of uniform warm-up, learning from the first batch of 32."""
+    """Pendulum-v1 (200-step episodes), two envs, tiny nets, 600 env steps: 400 of uniform warm-up (so
+    both envs' first episodes), learning from step 300 (a metrics row at 250 comes before it)."""
     from hydra import compose, initialize_config_dir
 
-    base = ["env=gym", "env.id=Pendulum-v1", "algo.n_critics=2", "algo.n_quantiles=5", "algo.n_dropped_per_critic=1",
-            "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=2", "buffer_capacity=2000",
-            "total_env_steps=500", "warmup_steps=250", "learning_starts=null", "batch_size=32", "scan_unroll=1",
-            "normalize_obs=false", "eval_every=250", "checkpoint_every=500", f"seed={seed}", f"run_dir={run_dir}",
-            "progress=false", "compilation_cache=null"]
+    base = ["env=gym", "env.id=Pendulum-v1", "num_envs=2", "algo.n_critics=2", "algo.n_quantiles=5",
+            "algo.n_dropped_per_critic=1", "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=2",
+            "buffer_capacity=2000", "total_env_steps=600", "warmup_steps=400", "learning_starts=300", "batch_size=32",
+            "scan_unroll=1", "normalize_obs=false", "eval_every=250", "checkpoint_every=600", f"seed={seed}",
+            f"run_dir={run_dir}", "progress=false", "compilation_cache=null"]
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
         return compose("config", overrides=base + list(extra))
 
 
 @pytest.fixture(scope="module")
 def lanes_run(tmp_path_factory):
-    """Seeds 3 and 4 as two lanes of one process, and each seed as its own run."""
+    """Seeds 3 and 4 as two lanes of one process (two envs each), and each seed as its own run."""
     root = tmp_path_factory.mktemp("lanes")
     lanes = run(_pendulum_cfg(root / "lanes", 3, "num_seeds=2"))
     singles = {s: run(_pendulum_cfg(root / f"s{s}", s)) for s in (3, 4)}
@@ -260,15 +261,16 @@ def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
         mine = [r for r in rows if int(r["seed"]) == seed]
         ref = list(csv.DictReader((single / "episodes.csv").open()))
         assert [int(r["episode"]) for r in mine] == [int(r["episode"]) for r in ref] == [1, 2]  # numbered per seed
-        assert [int(r["env_steps"]) for r in mine] == [int(r["env_steps"]) for r in ref]
-        # episode 1 is all warm-up (uniform actions from the lane's own key, the env seeded as seed's run):
-        # identical; episode 2 is learned from the lane's own buffer, equal up to float rounding of the vmap
-        assert float(mine[0]["return"]) == float(ref[0]["return"])
-        np.testing.assert_allclose([float(r["return"]) for r in mine], [float(r["return"]) for r in ref], rtol=1e-4)
+        assert [int(r["env_steps"]) for r in mine] == [int(r["env_steps"]) for r in ref] == [400, 400]
+        # both envs' first episodes are warm-up (uniform actions from the lane's own key, its envs seeded as
+        # that seed's run seeds them): identical, env by env
+        assert [float(r["return"]) for r in mine] == [float(r["return"]) for r in ref]
     # the two seeds differ (each lane has its own keys and envs), and evaluation is per lane plus the mean
     by_seed = {s: [float(r["return"]) for r in rows if int(r["seed"]) == s] for s in (3, 4)}
     assert by_seed[3][0] != by_seed[4][0]
-    last = list(csv.DictReader((lanes / "metrics.csv").open()))[-1]
+    metrics = list(csv.DictReader((lanes / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in metrics] == [250, 500, 600] and metrics[0]["critic_loss"] in ("", None)
+    last = metrics[-1]  # the policies learned from step 300 on, each lane from its own buffer:
     for s, single in singles.items():
         ref = list(csv.DictReader((single / "metrics.csv").open()))[-1]
         np.testing.assert_allclose(float(last[f"eval_return_mean_s{s}"]), float(ref["eval_return_mean"]), rtol=1e-3)
@@ -281,6 +283,8 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
     from tqc_jax import load_policy
     from tqc_jax.run import resume_config
 
+    import shutil
+
     lanes, singles = lanes_run
     obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
     for lane, seed in enumerate((3, 4)):  # before the resume: lane k's policy is seed 3 + k's run's
@@ -289,13 +293,20 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
         load_policy(lanes, lane=2)
     with pytest.raises(ValueError, match="lane=1 is invalid: this run has one seed"):
         load_policy(singles[3], lane=1)
-    run(resume_config(lanes, ["total_env_steps=800"]))
-    rows = list(csv.DictReader((lanes / "episodes.csv").open()))
+    copy = lanes.parent / "lanes_resumed"  # the fixture's run stays as it was for the other test
+    shutil.copytree(lanes, copy)
+    with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9, 0.9\] contradicts the state being continued"):
+        run(resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"]))
+    with pytest.raises(ValueError, match=r"has shape \(2[,)].*this configuration's state has \(3[,)].*num_seeds"):
+        run(resume_config(copy, ["num_seeds=3", "total_env_steps=1000"]))
+    run(resume_config(copy, ["total_env_steps=1000"]))
+    rows = list(csv.DictReader((copy / "episodes.csv").open()))
     for seed in (3, 4):
-        numbers = [int(r["episode"]) for r in rows if int(r["seed"]) == seed]
-        assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) == 3  # 2, then one after the resume
-    metrics = list(csv.DictReader((lanes / "metrics.csv").open()))
-    assert int(metrics[-1]["env_steps"]) == 800 and int(metrics[-1]["updates"]) > int(metrics[1]["updates"])
+        mine = [r for r in rows if int(r["seed"]) == seed]
+        assert [int(r["episode"]) for r in mine] == [1, 2, 3, 4]  # each env's next episode after the resume
+        assert [int(r["env_steps"]) for r in mine] == [400, 400, 1000, 1000]
+    metrics = list(csv.DictReader((copy / "metrics.csv").open()))
+    assert int(metrics[-1]["env_steps"]) == 1000 and int(metrics[-1]["updates"]) > int(metrics[2]["updates"])
 
 
 def test_num_seeds_is_validated_and_host_only(tmp_path):
@@ -345,3 +356,10 @@ def test_lane_hparams_give_each_lane_its_own_traced_settings():
         HostConfig(num_seeds=2, lane_hparams={"lr": [0.1, 0.2]})
     with pytest.raises(ValueError, match="it needs num_seeds >= 2 lanes"):
         HostConfig(lane_hparams={"gamma": [0.9]})
+    with pytest.raises(ValueError, match=r"lane_hparams.gamma=1.5 is invalid: must be in \[0.0, 1.0\)"):
+        HostConfig(num_seeds=2, lane_hparams={"gamma": [0.9, 1.5]})
+    with pytest.raises(ValueError, match="lane_hparams=.* is invalid: must be a mapping"):
+        HostConfig(num_seeds=2, lane_hparams=[0.9, 0.5])
+    bad = HostConfig(num_seeds=2, lane_hparams={"n_dropped_per_critic": [1, 5]}, **kw)
+    with pytest.raises(ValueError, match=r"n_dropped_per_critic=\[1.0, 5.0\] is invalid: each must be in \[0, 5\)"):
+        make_host_trainer(3, 1, make_tqc(TQCConfig(**small), 3, 1), bad).init(initial_key(bad))

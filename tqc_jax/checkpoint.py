@@ -50,6 +50,11 @@ def restore(path: str | Path, template: Any) -> Any:
         raise ValueError(f"checkpoint {path} does not match the template state ({err})") from err
     if len(flat) != len(abstract):
         raise ValueError(f"checkpoint {path} holds {len(flat)} arrays; the template state has {len(abstract)}")
+    for name, spec in abstract.items():  # orbax hands back the saved shapes, whatever was asked for
+        if np.shape(flat[name]) != spec.shape:
+            raise ValueError(f"checkpoint {path}: array {int(name)} has shape {np.shape(flat[name])}, this configuration's "
+                             f"state has {spec.shape}: it was saved with other settings (network sizes, buffer_capacity, "
+                             "num_envs or num_seeds)")
     restored = []
     for i, x in enumerate(leaves):
         value = jnp.asarray(flat[f"{i:05d}"]) if raw[i].size > 0 else jnp.zeros(raw[i].shape, raw[i].dtype)

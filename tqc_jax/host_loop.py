@@ -97,7 +97,11 @@ class HostConfig:
             raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
         if self.lane_hparams is not None:
             from tqc_jax.agent import HParams
+            from tqc_jax.config import _check_real
 
+            if not hasattr(self.lane_hparams, "keys") and not isinstance(self.lane_hparams, tuple):
+                raise ValueError(f"lane_hparams={self.lane_hparams!r} is invalid: must be a mapping of setting -> "
+                                 "one value per lane, e.g. {gamma: [0.99, 0.98]}")
             items = dict(self.lane_hparams)
             if self.num_seeds < 2 or not items:
                 raise ValueError(f"lane_hparams={items!r} is invalid: it needs num_seeds >= 2 lanes and at least "
@@ -111,6 +115,9 @@ class HostConfig:
                                    for v in values)):
                     raise ValueError(f"lane_hparams.{name}={values!r} is invalid: must be a list of num_seeds="
                                      f"{self.num_seeds} finite numbers, one per lane")
+                for v in values:  # the ranges the algorithm's config enforces (atoms dropped < M: at init)
+                    lo, hi, lo_open, hi_open = _LANE_RANGES[name]
+                    _check_real(f"lane_hparams.{name}", v, lo, hi, lo_open=lo_open, hi_open=hi_open)
             object.__setattr__(self, "lane_hparams",
                                tuple((k, tuple(float(v) for v in items[k])) for k in sorted(items)))
         if self.buffer_capacity < self.num_envs:
@@ -140,6 +147,12 @@ class HostConfig:
             return sizes[-1]
         share = min(updates / self.batch_growth_updates, 1.0)
         return sizes[min(int(share * len(sizes)), len(sizes) - 1)]
+
+
+# lane_hparams' allowed values, as TQCConfig / SACConfig check them: (lo, hi, lo open, hi open)
+_LANE_RANGES = dict(gamma=(0.0, 1.0, False, True), tau=(0.0, 1.0, False, False), actor_lr=(0.0, 1.0, True, False),
+                    critic_lr=(0.0, 1.0, True, False), alpha_lr=(0.0, 1.0, True, False),
+                    target_entropy=(-1e6, 1e6, False, False), n_dropped_per_critic=(0.0, 1e9, False, False))
 
 
 class HostState(NamedTuple):
@@ -239,6 +252,11 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             missing = [k for k, _ in cfg.lane_hparams if getattr(hp, k) is None]
             if missing:
                 raise ValueError(f"lane_hparams {missing} do not apply to this algorithm (its state has no such setting)")
+            n_atoms = getattr(agent.critic, "n_outputs", None)  # TQC: the atoms per critic
+            for k, values in cfg.lane_hparams:
+                if k == "n_dropped_per_critic" and n_atoms is not None and max(values) >= n_atoms:
+                    raise ValueError(f"lane_hparams.n_dropped_per_critic={list(values)} is invalid: each must be "
+                                     f"in [0, {n_atoms}) (algo.n_quantiles={n_atoms})")
             hp = hp._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in cfg.lane_hparams})
             state = state._replace(agent=state.agent._replace(hparams=hp))
         return state._replace(updates=state.updates[0], update_credit=state.update_credit[0])
@@ -385,6 +403,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     lanes, n = hc.num_seeds, hc.num_envs
     if getattr(env, "num_envs", lanes * n) != lanes * n:
         raise ValueError(f"the env has {env.num_envs} envs; num_seeds={lanes} x num_envs={n} needs {lanes * n}")
+    for k_, values in hc.lane_hparams or ():  # a resume keeps the checkpoint's settings: refuse a changed config
+        restored = np.asarray(getattr(state.agent.hparams, k_), np.float64).reshape(-1)
+        if restored.shape != (lanes,) or not np.allclose(restored, values, rtol=1e-6):
+            raise ValueError(f"lane_hparams.{k_}={list(values)} contradicts the state being continued, which has "
+                             f"{restored.tolist()}: a resume keeps its run's settings (start a new run_dir instead)")
     lane_steps = np.asarray(state.env_steps, np.int64).reshape(lanes).copy()  # valid transitions per lane
     lane_episodes = np.asarray(state.episodes, np.int64).reshape(lanes).copy()
     env_steps, updates = int(lane_steps.min()), int(state.updates)  # the schedule follows the slowest lane
@@ -507,8 +530,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 if lanes > 1:  # name the lanes where a loss went non-finite (the lanes' mean shows only that one did)
                     from tqc_jax.run import NonFiniteError
 
-                    for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):
-                        values = np.asarray(metrics.get(k_, 0.0), np.float64).reshape(lanes, -1)
+                    for k_ in [k_ for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q") if k_ in metrics]:
+                        values = np.asarray(metrics[k_], np.float64).reshape(lanes, -1)
                         bad = [seeds[s] for s in range(lanes) if not np.all(np.isfinite(values[s]))]
                         if bad:
                             raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
