@@ -363,3 +363,40 @@ def test_lane_hparams_give_each_lane_its_own_traced_settings():
     bad = HostConfig(num_seeds=2, lane_hparams={"n_dropped_per_critic": [1, 5]}, **kw)
     with pytest.raises(ValueError, match=r"n_dropped_per_critic=\[1.0, 5.0\] is invalid: each must be in \[0, 5\)"):
         make_host_trainer(3, 1, make_tqc(TQCConfig(**small), 3, 1), bad).init(initial_key(bad))
+
+
+class SeedLength(gym.Env):
+    """Episodes of 3 + (seed % 4) steps, the seed being the one of the env's first reset."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.length, self.t = 3, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.length = 3 + seed % 4
+        self.t = 0
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(3, self.t, np.float32), 1.0, self.t >= self.length, False, {}
+
+
+gym.register("TqcSeedLength-v0", entry_point=SeedLength)
+
+
+def test_a_stop_rule_waits_for_every_lane(tmp_path):
+    """Lane 0 (seed 4: 3-step episodes) reaches max_episodes long before lane 1 (seed 5: 4 steps) does;
+    the run stops only once lane 1 has too, and lane 0 trains on meanwhile."""
+    run_dir = run(_cfg(tmp_path, "stop", "env.id=TqcSeedLength-v0", "num_envs=1", "num_seeds=2", "seed=4",
+                       "max_episodes=12", "total_env_steps=100000", "warmup_steps=20", "learning_starts=20",
+                       "eval_every=100000", "checkpoint_every=100000"))
+    rows = list(csv.DictReader((run_dir / "episodes.csv").open()))
+    lengths = {s: [int(r["length"]) for r in rows if int(r["seed"]) == s] for s in (4, 5)}
+    assert set(lengths[4]) == {3} and set(lengths[5]) == {4}
+    # an episode of L steps takes L + 1 vector steps (the next-step reset): lane 1's 12 take 60, in
+    # which lane 0 ends 15 of its own (a stop at the first lane to get there would give 12 and 9)
+    assert len(lengths[5]) == 12 and len(lengths[4]) == 15
