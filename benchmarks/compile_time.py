@@ -44,28 +44,11 @@ def child(spec: str, learn_iters: int, quick: bool) -> dict:
     import numpy as np
 
     sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
-    import envs
-    from tqc_jax.config import TQCConfig
-    from tqc_jax.tqc import make_tqc
-    from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
-    from trainer_vs_brax import D_PER_CRITIC, EVAL_ENVS, PRESETS, _parse_spec
+    from tqc_jax.train import compile_concurrently
+    from trainer_vs_brax import build_ours
 
     jax.config.update("jax_enable_compilation_cache", False)
-    task, preset_name, backend, seed = _parse_spec(spec)
-    preset = PRESETS[preset_name]
-    train_kw = dict(preset["train"], total_env_steps=10**9, buffer_capacity=1_000_000, seed=seed)
-    algo_kw = dict(preset["algo"], n_dropped_per_critic=D_PER_CRITIC.get(task, 2))
-    episode_length, eval_envs = 1000, EVAL_ENVS
-    if quick:
-        train_kw.update(num_envs=8, updates_per_step=2, batch_size=32, warmup_steps=64, learning_starts=64,
-                        buffer_capacity=20_000)
-        algo_kw.update(critic_hidden=(32, 32), actor_hidden=(32, 32))
-        episode_length, eval_envs = 50, 4
-    cfg = TrainConfig(**train_kw)
-    env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend)
-    eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
-    agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
-    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False)
+    _, _, _, seed, _, _, cfg, _, trainer = build_ours(spec, quick)
     build_s = time.perf_counter() - t0
     key = jax.random.key(seed)
     state_shape = jax.eval_shape(trainer.init, key)

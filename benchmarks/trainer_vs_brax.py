@@ -190,24 +190,13 @@ def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     return task, preset, backend, seed
 
 
-def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
-               concurrent_compile: bool = True) -> dict:
-    t0 = time.perf_counter()
-    import jax
-    import numpy as np
-
+def build_ours(spec: str, quick: bool) -> tuple:
+    """(task, preset, backend, seed, train kwargs, algo kwargs, TrainConfig, env, trainer) of a run spec:
+    the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length."""
     import envs
-    from tqc_jax import buffer
     from tqc_jax.config import TQCConfig
-    from tqc_jax.run import use_compilation_cache
     from tqc_jax.tqc import make_tqc
-    from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
-
-    cache_entries = None
-    if cache:  # a seed sweep's later runs: programs come from the persistent cache the earlier ones filled
-        use_compilation_cache(cache)
-        cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
-    t_import = time.perf_counter() - t0
+    from tqc_jax.train import TrainConfig, make_trainer
 
     task, preset_name, backend, seed = _parse_spec(spec)
     preset = PRESETS[preset_name]
@@ -225,6 +214,28 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like
     trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False)
+    return task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer
+
+
+def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
+               concurrent_compile: bool = True) -> dict:
+    t0 = time.perf_counter()
+    import jax
+    import numpy as np
+
+    import envs  # noqa: F401 - imported here, so import_s counts it
+    from tqc_jax import buffer
+    from tqc_jax.run import use_compilation_cache
+    from tqc_jax.tqc import make_tqc  # noqa: F401 - as envs
+    from tqc_jax.train import compile_concurrently
+
+    cache_entries = None
+    if cache:  # a seed sweep's later runs: programs come from the persistent cache the earlier ones filled
+        use_compilation_cache(cache)
+        cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
+    t_import = time.perf_counter() - t0
+
+    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     if concurrent_compile:  # as `tqc_jax.run` does: init, iteration and evaluate compile at once

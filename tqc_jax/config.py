@@ -40,6 +40,19 @@ def _check_real(field: str, value: Any, lo: float, hi: float, *, lo_open: bool, 
         _fail(field, value, f"must be in {interval}")
 
 
+# the allowed values of the traced settings (agent.HParams), (lo, hi, lo open, hi open): checked here
+# and, per lane, by the host loop's lane_hparams
+HPARAM_RANGES: dict[str, tuple[float, float, bool, bool]] = dict(
+    gamma=(0.0, 1.0, False, True), tau=(0.0, 1.0, False, False), actor_lr=(0.0, 1.0, True, False),
+    critic_lr=(0.0, 1.0, True, False), alpha_lr=(0.0, 1.0, True, False), target_entropy=(-1e6, 1e6, False, False))
+
+
+def check_hparam(field: str, name: str, value: Any) -> None:
+    """`value` of the traced setting `name` within HPARAM_RANGES; errors name `field`."""
+    lo, hi, lo_open, hi_open = HPARAM_RANGES[name]
+    _check_real(field, value, lo, hi, lo_open=lo_open, hi_open=hi_open)
+
+
 def _check_hidden(field: str, value: Any) -> tuple[int, ...]:
     if not isinstance(value, (tuple, list)) or len(value) == 0:
         _fail(field, value, "must be a non-empty tuple of positive layer widths, e.g. (256, 256)")
@@ -76,17 +89,15 @@ class _ActorCriticConfig:
         object.__setattr__(self, "critic_hidden", _check_hidden("critic_hidden", self.critic_hidden))
         object.__setattr__(self, "actor_hidden", _check_hidden("actor_hidden", self.actor_hidden))
         _check_bool("critic_layer_norm", self.critic_layer_norm)
-        _check_real("gamma", self.gamma, 0.0, 1.0, lo_open=False, hi_open=True)
-        _check_real("tau", self.tau, 0.0, 1.0, lo_open=False, hi_open=False)
-        for name in ("actor_lr", "critic_lr", "alpha_lr"):
-            _check_real(name, getattr(self, name), 0.0, 1.0, lo_open=True, hi_open=False)
+        for name in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr"):
+            check_hparam(name, name, getattr(self, name))
         _check_bool("autotune_alpha", self.autotune_alpha)
         if self.autotune_alpha:
             _check_real("init_alpha", self.init_alpha, 0.0, 1e6, lo_open=True, hi_open=False)
         else:  # a fixed temperature may be 0 (no entropy bonus)
             _check_real("init_alpha", self.init_alpha, 0.0, 1e6, lo_open=False, hi_open=False)
         if self.target_entropy is not None:
-            _check_real("target_entropy", self.target_entropy, -1e6, 1e6, lo_open=False, hi_open=False)
+            check_hparam("target_entropy", "target_entropy", self.target_entropy)
         if self.compute_dtype not in _COMPUTE_DTYPES:
             _fail("compute_dtype", self.compute_dtype, f"must be one of {_COMPUTE_DTYPES}")
 

@@ -97,7 +97,7 @@ class HostConfig:
             raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
         if self.lane_hparams is not None:
             from tqc_jax.agent import HParams
-            from tqc_jax.config import _check_real
+            from tqc_jax.config import check_hparam
 
             if not hasattr(self.lane_hparams, "keys") and not isinstance(self.lane_hparams, tuple):
                 raise ValueError(f"lane_hparams={self.lane_hparams!r} is invalid: must be a mapping of setting -> "
@@ -115,9 +115,12 @@ class HostConfig:
                                    for v in values)):
                     raise ValueError(f"lane_hparams.{name}={values!r} is invalid: must be a list of num_seeds="
                                      f"{self.num_seeds} finite numbers, one per lane")
-                for v in values:  # the ranges the algorithm's config enforces (atoms dropped < M: at init)
-                    lo, hi, lo_open, hi_open = _LANE_RANGES[name]
-                    _check_real(f"lane_hparams.{name}", v, lo, hi, lo_open=lo_open, hi_open=hi_open)
+                for v in values:  # the ranges the algorithm's config enforces (atoms dropped: >= 0 here, < M at init)
+                    if name == "n_dropped_per_critic":
+                        if v < 0:
+                            raise ValueError(f"lane_hparams.{name}={v!r} is invalid: must be >= 0")
+                    else:
+                        check_hparam(f"lane_hparams.{name}", name, v)
             object.__setattr__(self, "lane_hparams",
                                tuple((k, tuple(float(v) for v in items[k])) for k in sorted(items)))
         if self.buffer_capacity < self.num_envs:
@@ -149,12 +152,6 @@ class HostConfig:
         return sizes[min(int(share * len(sizes)), len(sizes) - 1)]
 
 
-# lane_hparams' allowed values, as TQCConfig / SACConfig check them: (lo, hi, lo open, hi open)
-_LANE_RANGES = dict(gamma=(0.0, 1.0, False, True), tau=(0.0, 1.0, False, False), actor_lr=(0.0, 1.0, True, False),
-                    critic_lr=(0.0, 1.0, True, False), alpha_lr=(0.0, 1.0, True, False),
-                    target_entropy=(-1e6, 1e6, False, False), n_dropped_per_critic=(0.0, 1e9, False, False))
-
-
 class HostState(NamedTuple):
     """With lanes (num_seeds > 1) every array has a leading lane axis, the counters env_steps and
     episodes too (one per lane); updates and update_credit are the lanes' shared schedule."""
@@ -176,16 +173,22 @@ def initial_key(cfg: HostConfig) -> jax.Array:
     return jnp.stack([jax.random.key(cfg.seed + s) for s in range(cfg.num_seeds)])
 
 
-def lane(tree: Any, index: int, cfg: HostConfig) -> Any:
-    """Lane `index` of a lane-stacked pytree (the tree itself without lanes). 0-d leaves are the
-    lanes' shared values (HostState's updates, update_credit) and stay as they are."""
+def check_lane(index: int, cfg: HostConfig) -> None:
+    """A valid lane index of `cfg`'s run, else an error naming the run's lanes."""
     if cfg.num_seeds == 1:
         if index != 0:
             raise ValueError(f"lane={index} is invalid: this run has one seed (lane 0)")
-        return tree
-    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < cfg.num_seeds:
+    elif isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < cfg.num_seeds:
         raise ValueError(f"lane={index!r} is invalid: this run's lanes are 0..{cfg.num_seeds - 1} "
                          f"(seeds {cfg.seed}..{cfg.seed + cfg.num_seeds - 1})")
+
+
+def lane(tree: Any, index: int, cfg: HostConfig) -> Any:
+    """Lane `index` of a lane-stacked pytree (the tree itself without lanes). 0-d leaves are the
+    lanes' shared values (HostState's updates, update_credit) and stay as they are."""
+    check_lane(index, cfg)
+    if cfg.num_seeds == 1:
+        return tree
     return jax.tree.map(lambda x: x[index] if np.ndim(x) else x, tree)
 
 

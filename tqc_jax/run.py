@@ -440,7 +440,7 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
     if isinstance(train_cfg, HostConfig):
-        host_loop.lane(None, lane, train_cfg)  # an invalid lane fails before the restore
+        host_loop.check_lane(lane, train_cfg)  # an invalid lane fails before the restore
     elif lane != 0:
         raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
     state = restore_state(found[1], trainer.init(initial_key(train_cfg)), cfg)
