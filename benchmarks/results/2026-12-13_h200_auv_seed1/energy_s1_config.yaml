@@ -1,0 +1,57 @@
+seed: 1
+run_dir: /tmp/auv_energy_s1
+resume: null
+eval_every: 256000
+eval_envs: 16
+checkpoint_every: 1000000
+checkpoint_buffer: true
+progress: false
+compilation_cache: null
+total_env_steps: 3000000
+num_envs: 256
+unroll_length: 1
+updates_per_step: 16
+batch_size: 512
+buffer_capacity: 1000000
+warmup_steps: 8192
+learning_starts: 8192
+normalize_obs: true
+reward_scale: 1.0
+scan_unroll: 4
+utd: 1.0
+batch_size_start: null
+batch_growth_updates: 0
+batch_size_steps: 4
+max_episodes: null
+solved_return: null
+num_seeds: 1
+lane_hparams: null
+algo:
+  name: tqc
+  n_critics: 2
+  n_quantiles: 25
+  n_dropped_per_critic: 2
+  critic_hidden:
+  - 256
+  - 256
+  actor_hidden:
+  - 256
+  - 256
+  critic_layer_norm: false
+  gamma: 0.99
+  tau: 0.005
+  actor_lr: 0.0006
+  critic_lr: 0.0006
+  alpha_lr: 0.0006
+  init_alpha: 1.0
+  autotune_alpha: true
+  target_entropy: null
+  huber_kappa: 1.0
+  truncate_actor: false
+  compute_dtype: float32
+env:
+  name: auv
+  episode_length: 400
+  backend: null
+  action_repeat: 1
+  reward: energy
