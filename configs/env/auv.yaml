@@ -1,8 +1,9 @@
 # @package _global_
 # 6-DOF BlueROV2-Heavy-like vehicle (envs/auv.py): reach and hold a random pose from 8 thruster commands.
-# NOT searched. This loop met issue 5's goals on ONE seed (BENCHMARKS.md, one H100, 3M steps in 80 s per
-# reward): tracking 0.95x the PID's RMS position error and 0.91x its settling time; energy-aware −92%
-# energy at +3% RMS. N = 2 critics 2x256 as the tuned Brax presets; d = 2 per critic.
+# NOT searched. This loop met issue 5's goals on TWO seeds (BENCHMARKS.md; seed 0: one H100, 3M steps in 80 s per
+# reward; seed 1: one H200, stopped at 2.6M steps): tracking 0.95x / 0.94x the PID's RMS position error and
+# 0.91x / 0.91x its settling time; energy-aware −92% / −85% energy at +3% / +3% RMS. N = 2 critics 2x256 as
+# the tuned Brax presets; d = 2 per critic.
 # env.reward=energy (tracking − env.energy_weight · power / power_ref) or env.reward=power_budget
 # (env.power_budget W); any other AUV(...) keyword or AUVParams field works too (env.max_distance=1.0, env.mass=14.0)
 env:
