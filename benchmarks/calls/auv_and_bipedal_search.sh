@@ -18,9 +18,8 @@ for f in $OUT/logs/auv_*.log; do echo $f; grep -v Warn $f | tail -2; done
 timeout $((L + 5 - SECONDS)) python benchmarks/auv_report.py --tracking $(for s in $SEEDS; do echo /tmp/auv_tracking_s$s; done) --energy $(for s in $SEEDS; do echo /tmp/auv_energy_s$s; done) --out $OUT/auv > $OUT/logs/auv_report.log 2>&1
 echo "report done at $SECONDS s"; tail -16 $OUT/logs/auv_report.log
 for r in tracking energy; do for s in $SEEDS; do mkdir -p $OUT/runs/auv_${r}_s$s; cp /tmp/auv_${r}_s$s/*.csv /tmp/auv_${r}_s$s/*.yaml $OUT/runs/auv_${r}_s$s/ 2>/dev/null; done; done
-(cd $OUT && tar czf auv.tgz runs auv logs/auv_* && rm -rf runs auv logs/auv_*)
+pack auv.tgz runs auv $(cd $OUT && ls -d logs/auv_*)
 wait $BW
-rm -rf $OUT/bw_utd4/ours_*/checkpoints $OUT/bw_utd4/ours_*/tb
 tail -14 $OUT/logs/bw_utd4.log
-(cd $OUT && tar czf bw.tgz logs bw_utd4 && rm -rf bw_utd4 logs)
+pack bw.tgz logs bw_utd4
 echo "end $SECONDS"

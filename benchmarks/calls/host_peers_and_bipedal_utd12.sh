@@ -7,7 +7,6 @@ timeout 200 python benchmarks/host_loop_throughput.py --warm 500 --steps 1500 --
 echo "host done at $SECONDS"; tail -16 $OUT/logs/host.log
 B=$((575 - SECONDS - 30))
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $B --settings "gamma=0.99,0.98;tau=0.005,0.02;actor_lr=3e-4,7.3e-4;critic_lr=3e-4,7.3e-4;alpha_lr=3e-4,7.3e-4" --out $OUT/bw_utd12 --extra "utd=12;buffer_capacity=200000;checkpoint_buffer=false" > $OUT/logs/bw_utd12.log 2>&1
-rm -rf $OUT/bw_utd12/ours_*/checkpoints $OUT/bw_utd12/ours_*/tb
 tail -14 $OUT/logs/bw_utd12.log
-(cd $OUT && tar czf results.tgz logs host bw_utd12 && rm -rf bw_utd12)
+pack results.tgz logs host bw_utd12
 echo "end $SECONDS"

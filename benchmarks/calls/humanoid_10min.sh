@@ -4,4 +4,5 @@
 source benchmarks/calls/device_setup.sh
 python benchmarks/trainer_vs_brax.py ours --runs humanoid:C --budget-s ${B:-555} --eval-every-s 10 --out $OUT/ours > $OUT/ours.log 2>&1
 tail -30 $OUT/ours.log
+pack ours.tgz ours ours.log
 echo "end $SECONDS"
