@@ -11,6 +11,7 @@ reports the median time of an iteration with learning and of one evaluation, so 
 compiles faster but runs slower shows.
 
     python benchmarks/compile_time.py --spec humanoid:C --variants default,autotune0,nocmdbuf --out $OUT/compile
+    python benchmarks/compile_time.py --spec humanoid:C --variants default --resets fresh,pool --out $OUT/reset
     python benchmarks/compile_time.py --spec pendulum:C --variants default,autotune0 --quick --out /tmp/ct   # CPU smoke
 
 Variants (VARIANTS): default = no flags; autotune0 = --xla_gpu_autotune_level=0 (no GEMM/fusion
@@ -38,7 +39,7 @@ VARIANTS = {
 }
 
 
-def child(spec: str, learn_iters: int, quick: bool) -> dict:
+def child(spec: str, learn_iters: int, quick: bool, reset: str = "pool") -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -48,7 +49,7 @@ def child(spec: str, learn_iters: int, quick: bool) -> dict:
     from trainer_vs_brax import build_ours
 
     jax.config.update("jax_enable_compilation_cache", False)
-    _, _, _, seed, _, _, cfg, _, trainer = build_ours(spec, quick)
+    _, _, _, seed, _, _, cfg, _, trainer = build_ours(spec, quick, reset)
     build_s = time.perf_counter() - t0
     key = jax.random.key(seed)
     state_shape = jax.eval_shape(trainer.init, key)
@@ -78,7 +79,7 @@ def child(spec: str, learn_iters: int, quick: bool) -> dict:
         te = time.perf_counter()
         jax.block_until_ready(compiled.evaluate(state.agent, state.obs_stats, jax.random.fold_in(eval_key, i)))
         eval_times.append(time.perf_counter() - te)
-    return dict(spec=spec, xla_flags=os.environ.get("XLA_FLAGS", ""), device=str(jax.devices()[0].device_kind),
+    return dict(spec=spec, reset=reset, xla_flags=os.environ.get("XLA_FLAGS", ""), device=str(jax.devices()[0].device_kind),
                 build_s=build_s, compile_init_s=seq["init"], compile_iteration_s=seq["iteration"],
                 compile_evaluate_s=seq["evaluate"], compile_sum_s=sum(seq.values()),
                 compile_concurrent_s=concurrent_s, iterations_run=iters,
@@ -88,13 +89,13 @@ def child(spec: str, learn_iters: int, quick: bool) -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| variant | XLA_FLAGS | build s | compile init / iteration / evaluate s | sum s | concurrent s "
-             "| iteration ms (learning) | evaluate ms |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| variant | reset | XLA_FLAGS | build s | compile init / iteration / evaluate s | sum s | concurrent s "
+             "| iteration ms (learning) | evaluate ms |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['variant']} | `{r['xla_flags']}` | failed: {r['error'][:80]} | | | | | |")
+            lines.append(f"| {r['variant']} | {r.get('reset', 'fresh')} | `{r['xla_flags']}` | failed: {r['error'][:80]} | | | | | |")
             continue
-        lines.append(f"| {r['variant']} | `{r['xla_flags']}` | {r['build_s']:.1f} | {r['compile_init_s']:.1f} / "
+        lines.append(f"| {r['variant']} | {r.get('reset', 'fresh')} | `{r['xla_flags']}` | {r['build_s']:.1f} | {r['compile_init_s']:.1f} / "
                      f"{r['compile_iteration_s']:.1f} / {r['compile_evaluate_s']:.1f} | {r['compile_sum_s']:.1f} | "
                      f"{r['compile_concurrent_s']:.1f} | {r['t_learn_iteration_ms']:.2f} | {r['t_evaluate_ms']:.0f} |")
     return "\n".join(lines)
@@ -105,29 +106,35 @@ def main(argv: list[str]) -> None:
     p.add_argument("--spec", default="humanoid:C", help="TASK:PRESET[:BACKEND[:SEED]] as in trainer_vs_brax.py")
     p.add_argument("--variants", default="default,autotune0,nocmdbuf")
     p.add_argument("--learn-iters", type=int, default=30)
+    p.add_argument("--resets", default="pool", help="comma-separated training-env resets to compare: fresh,pool "
+                   "(envs.make's `reset`; evaluation never compiles a reset)")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a._child:
-        print("RESULT " + json.dumps(child(a.spec, a.learn_iters, a.quick)), flush=True)
+        print("RESULT " + json.dumps(child(a.spec, a.learn_iters, a.quick, a.resets)), flush=True)
         return
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for variant in a.variants.split(","):
+    runs = [(v, r) for v in a.variants.split(",") for r in a.resets.split(",")]
+    for variant, reset in runs:
         if variant not in VARIANTS:
             raise SystemExit(f"--variants: {variant!r} is unknown; one of {sorted(VARIANTS)}")
+        if reset not in ("fresh", "pool"):
+            raise SystemExit(f"--resets: {reset!r} is unknown; one of ['fresh', 'pool']")
+        label = f"{variant}_{reset}"
         env = dict(os.environ, XLA_FLAGS=" ".join(x for x in (os.environ.get("XLA_FLAGS", ""), VARIANTS[variant]) if x))
         cmd = [sys.executable, __file__, "--_child", "--spec", a.spec, "--learn-iters", str(a.learn_iters),
-               "--out", str(a.out), *(["--quick"] if a.quick else [])]
+               "--resets", reset, "--out", str(a.out), *(["--quick"] if a.quick else [])]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
-        (a.out / f"{variant}.log").write_text(proc.stdout + proc.stderr)
+        (a.out / f"{label}.log").write_text(proc.stdout + proc.stderr)
         found = [line[7:] for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
         row = json.loads(found[-1]) if found else dict(error=(proc.stderr.strip().splitlines() or ["no output"])[-1],
-                                                        xla_flags=env["XLA_FLAGS"])
+                                                        xla_flags=env["XLA_FLAGS"], reset=reset)
         row["variant"] = variant
         rows.append(row)
-        (a.out / f"{variant}.json").write_text(json.dumps(row, indent=1))
+        (a.out / f"{label}.json").write_text(json.dumps(row, indent=1))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     text = table(rows)
     (a.out / "summary_compile.md").write_text(text + "\n")

@@ -190,7 +190,12 @@ def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     return task, preset, backend, seed
 
 
-def build_ours(spec: str, quick: bool) -> tuple:
+# the training envs' reset of our runs: the configs' choice for these tasks (configs/env/*.yaml `reset`); the
+# results of 2026-12-13 before session 7 were measured with "fresh" (every reset drew a new initial state)
+DEFAULT_RESET = "pool"
+
+
+def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET) -> tuple:
     """(task, preset, backend, seed, train kwargs, algo kwargs, TrainConfig, env, trainer) of a run spec:
     the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length."""
     import envs
@@ -209,7 +214,7 @@ def build_ours(spec: str, quick: bool) -> tuple:
         algo_kw.update(critic_hidden=(32, 32), actor_hidden=(32, 32))
         episode_length, eval_envs = 50, 4
     cfg = TrainConfig(**train_kw)
-    env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend)
+    env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend, reset=reset)
     eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like
@@ -218,7 +223,7 @@ def build_ours(spec: str, quick: bool) -> tuple:
 
 
 def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
-               concurrent_compile: bool = True) -> dict:
+               concurrent_compile: bool = True, reset: str = DEFAULT_RESET) -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -235,7 +240,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
     t_import = time.perf_counter() - t0
 
-    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick)
+    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     if concurrent_compile:  # as `tqc_jax.run` does: init, iteration and evaluate compile at once
@@ -312,7 +317,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
                                                                    for k, v in algo_kw.items()},
         replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
-        compile_mode="concurrent" if concurrent_compile else "sequential",
+        compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
         cache_entries_at_start=cache_entries, compile_s=compile_s,
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,
@@ -333,10 +338,11 @@ def child_probe(task: str, backend: str, num_envs: int, quick: bool) -> dict:
     steps = 100 if not quick else 5
     num_envs = num_envs if not quick else 8
     auto = envs.make(task, num_envs, episode_length=1000, backend=backend)
+    pool = envs.make(task, num_envs, episode_length=1000, backend=backend, reset="pool")
     plain = VmapWrapper(EpisodeWrapper(envs.make_single(task, backend), 1000), num_envs)
     out = dict(name=f"probe_{task}_{backend}", impl="probe", task=task, backend=backend, num_envs=num_envs,
                steps=steps)
-    for label, env in (("fresh_reset", auto), ("no_reset", plain)):
+    for label, env in (("fresh_reset", auto), ("pool_reset", pool), ("no_reset", plain)):
         def roll(state, key):
             def body(carry, k):
                 action = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
@@ -358,6 +364,7 @@ def child_probe(task: str, backend: str, num_envs: int, quick: bool) -> dict:
         best = sorted(times)[len(times) // 2]
         out[label] = dict(steps_per_s=num_envs * steps / best, compile_s=compile_s, median_call_s=best)
     out["reset_overhead"] = out["no_reset"]["steps_per_s"] / out["fresh_reset"]["steps_per_s"] - 1
+    out["pool_reset_overhead"] = out["no_reset"]["steps_per_s"] / out["pool_reset"]["steps_per_s"] - 1
     return out
 
 
@@ -391,13 +398,14 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--compilation-cache", default=None)
     p.add_argument("--name", default=None)
     p.add_argument("--sequential-compile", action="store_true")
+    p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"])
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
             result = child_brax(a.what, a.quick, a.budget_s)
         elif a.kind == "ours":
             result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache,
-                                concurrent_compile=not a.sequential_compile)
+                                concurrent_compile=not a.sequential_compile, reset=a.reset)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -443,17 +451,23 @@ def summary(results: list[dict]) -> str:
             return fmt.format(x) if isinstance(x, (int, float)) and x == x else "–"
 
         lines.append("| " + " | ".join([
-            r.get("file", r["name"]), r["task"], f(last.get("env_steps")), f(last.get("wall_s"), "{:.0f}"),
+            r.get("file", r["name"]) + (f" ({r.get('reset', 'fresh')} reset)" if r.get("impl") == "tqc_jax" else ""), r["task"],
+            f(last.get("env_steps")), f(last.get("wall_s"), "{:.0f}"),
             f(curve[0]["wall_s"] if curve else None, "{:.1f}"), f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
             f(r.get("env_share"), "{:.0%}"), f(_best_by(curve, 60)), f(_best_by(curve, 120)), f(best),
             f(hit, "{:.0f}"),
         ]) + " |")
     probes = [r for r in results if r.get("impl") == "probe"]
     if probes:
-        lines += ["", "| probe | envs | steps/s fresh reset | steps/s no reset | reset overhead |", "|---|---|---|---|---|"]
+        lines += ["", "| probe | envs | steps/s fresh reset | steps/s pool reset | steps/s no reset | reset overhead "
+                  "fresh / pool | compile s fresh / pool / no reset |", "|---|---|---|---|---|---|---|"]
         for r in probes:
+            pool = r.get("pool_reset")  # absent in results written before the pool existed
             lines.append(f"| {r['task']} {r['backend']} | {r['num_envs']} | {r['fresh_reset']['steps_per_s']:,.0f} | "
-                         f"{r['no_reset']['steps_per_s']:,.0f} | {r['reset_overhead']:+.0%} |")
+                         f"{pool['steps_per_s'] if pool else float('nan'):,.0f} | {r['no_reset']['steps_per_s']:,.0f} | "
+                         f"{r['reset_overhead']:+.0%} / {r.get('pool_reset_overhead', float('nan')):+.0%} | "
+                         f"{r['fresh_reset']['compile_s']:.1f} / {pool['compile_s'] if pool else float('nan'):.1f} / "
+                         f"{r['no_reset']['compile_s']:.1f} |")
     return "\n".join(lines)
 
 
@@ -506,6 +520,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--sequential-compile", action="store_true",
                    help="ours: compile init, the iteration and evaluate one after the other (before 1fb2885) "
                         "instead of at once as tqc_jax.run does")
+    p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"],
+                   help="ours: the training envs' reset (envs.make's `reset`): a fresh initial state at every "
+                        "reset, or a random one of a pool drawn at the start (no reset compiled into the step)")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -520,6 +537,7 @@ def main(argv: list[str]) -> None:
         seen: dict[str, int] = {}
         cache = ["--compilation-cache", a.compilation_cache] if a.compilation_cache else []
         cache += ["--sequential-compile"] if a.sequential_compile else []
+        cache += ["--reset", a.reset]
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

@@ -46,10 +46,12 @@ def make_single(name: str, backend: str | None = None, **kwargs: Any):
 
 
 def make(name: str, num_envs: int, episode_length: int = 1000, backend: str | None = None,
-         action_repeat: int = 1, **kwargs: Any) -> AutoResetWrapper:
-    """`num_envs` copies, time-limited and auto-reset; the final obs is kept in `info['final_obs']`."""
+         action_repeat: int = 1, reset: str = "fresh", **kwargs: Any) -> AutoResetWrapper:
+    """`num_envs` copies, time-limited and auto-reset; the final obs is kept in `info['final_obs']`.
+    `reset`: "fresh" draws a new initial state at every reset, "pool" restarts from a random one of the
+    `num_envs` initial states drawn at `reset` (no `reset` compiled into the step; see AutoResetWrapper)."""
     env = make_single(name, backend, **kwargs)
-    return AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat), num_envs))
+    return AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat), num_envs), reset=reset)
 
 
 __all__ = ["BRAX_BACKENDS", "BRAX_ENVS", "Env", "EnvState", "dm_control_suite_tasks", "host_names", "make",

@@ -3,7 +3,8 @@
 Brax's own `AutoResetWrapper` overwrites the last observation of an episode with the reset one
 (and replays one cached initial state). Here the true last observation is kept in
 `info['final_obs']`, time-limit truncation is `info['truncation']` (bootstrap), termination is
-`done & ~truncation` (no bootstrap), and every reset draws a fresh initial state.
+`done & ~truncation` (no bootstrap), and a reset either draws a fresh initial state (`reset="fresh"`)
+or restarts from a random member of a pool of initial states drawn once (`reset="pool"`).
 """
 
 from __future__ import annotations
@@ -118,37 +119,91 @@ class VmapWrapper(Wrapper):
         return jax.vmap(self.env.step)(state, action)
 
 
+RESET_MODES = ("fresh", "pool")
+
+
 class AutoResetWrapper(Wrapper):
-    """Resets finished environments with a fresh initial state, keeping the final obs for the transition.
+    """Resets finished environments, keeping the final obs for the transition.
 
     Wraps a `VmapWrapper`. After `step`, `obs` is what the policy sees next (a reset obs where the
     episode ended), `info['final_obs']` the true next obs of the transition just taken, and
     `reward`, `done`, `info['truncation']` describe that transition.
+
+    `reset="fresh"`: every reset draws a new initial state, so the env's `reset` is part of every
+    compiled step (for Brax's humanoid on the positional backend it is 40% of the step's compile time
+    on a CPU and about 9% of its run time at 4096 envs on a GPU). `reset="pool"`: `reset(rng)` draws
+    `num_envs` initial states once and keeps them in `info['reset_pool']`; an env that ends restarts
+    from a pool member picked uniformly at random (its own key), so the step holds no `reset`. Brax's
+    own wrapper restarts each env from its one cached first state; the pool keeps the `num_envs`
+    draws of the initial-state distribution in play for every env. Info keys the reset sets (the
+    episode's step count, ...) are restored from the same member.
     """
 
-    def __init__(self, env: Any):
+    def __init__(self, env: Any, reset: str = "fresh"):
         super().__init__(env)
+        if reset not in RESET_MODES:
+            raise ValueError(f"env.reset={reset!r} is invalid: must be one of {RESET_MODES}")
         self.num_envs = env.num_envs
+        self.reset_mode = reset
 
     def reset(self, rng: jax.Array):
         rng, reset_rng = jax.random.split(rng)
         state = self.env.reset(reset_rng)
         info = dict(state.info, final_obs=state.obs, reset_key=jax.random.split(rng, self.num_envs))
+        if self.reset_mode == "pool":
+            info["reset_pool"] = dict(pipeline_state=state.pipeline_state, obs=state.obs, info=dict(state.info))
         return state.replace(info=info)
 
     def step(self, state, action: jax.Array):
         reset_key = state.info["reset_key"]
-        inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key")}
+        pool = state.info.get("reset_pool")
+        inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key", "reset_pool")}
         stepped = self.env.step(state.replace(info=inner_info), action)
         keys = jax.vmap(jax.random.split)(reset_key)  # (num_envs, 2)
-        fresh = self.env.reset_each(keys[:, 0])
+        if pool is None:
+            fresh = self.env.reset_each(keys[:, 0])
+            fresh_pipeline, fresh_obs, fresh_info = fresh.pipeline_state, fresh.obs, fresh.info
+        else:
+            pick = jax.vmap(lambda k: jax.random.randint(k, (), 0, self.num_envs))(keys[:, 0])
+            fresh_pipeline, fresh_obs, fresh_info = jax.tree.map(
+                lambda x: x[pick], (pool["pipeline_state"], pool["obs"], pool["info"]))
         done = stepped.done
-        shared = [k for k in stepped.info if k in fresh.info and k != "truncation"]
+        shared = [k for k in stepped.info if k in fresh_info and k != "truncation"]
         info = dict(stepped.info)
-        info.update(_where_done(done, {k: fresh.info[k] for k in shared}, {k: stepped.info[k] for k in shared}))
+        info.update(_where_done(done, {k: fresh_info[k] for k in shared}, {k: stepped.info[k] for k in shared}))
         info.update(final_obs=stepped.obs, reset_key=keys[:, 1])
+        if pool is not None:
+            info["reset_pool"] = pool
         return stepped.replace(
-            pipeline_state=_where_done(done, fresh.pipeline_state, stepped.pipeline_state),
-            obs=_where_done(done, fresh.obs, stepped.obs),
+            pipeline_state=_where_done(done, fresh_pipeline, stepped.pipeline_state),
+            obs=_where_done(done, fresh_obs, stepped.obs),
             info=info,
         )
+
+    def without_autoreset(self) -> "NoAutoReset":
+        """The same envs, reset like this wrapper's `reset` but never again: for evaluation, which
+        counts each env's first episode only, so its compiled loop needs no `reset` (nor a pool)."""
+        return NoAutoReset(self)
+
+
+class NoAutoReset(Wrapper):
+    """`AutoResetWrapper.without_autoreset()`: the same initial states (the same `reset` keys) and the
+    same state layout; after an episode ends the env just goes on stepping (its `done` stays set only
+    where the inner env says so), and `info['final_obs']` is the obs. Steps up to the first end of each
+    env are those of the auto-reset wrapper."""
+
+    def __init__(self, env: AutoResetWrapper):
+        super().__init__(env)
+        self.num_envs = env.num_envs
+
+    def reset(self, rng: jax.Array):
+        rng, reset_rng = jax.random.split(rng)
+        state = self.env.env.reset(reset_rng)
+        info = dict(state.info, final_obs=state.obs, reset_key=jax.random.split(rng, self.num_envs))
+        return state.replace(info=info)
+
+    def step(self, state, action: jax.Array):
+        kept = {k: state.info[k] for k in ("final_obs", "reset_key")}
+        inner_info = {k: v for k, v in state.info.items() if k not in kept}
+        stepped = self.env.env.step(state.replace(info=inner_info), action)
+        return stepped.replace(info=dict(stepped.info, final_obs=stepped.obs, reset_key=kept["reset_key"]))

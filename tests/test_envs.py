@@ -151,3 +151,57 @@ def test_every_brax_env_and_backend(name, backend):
             envs.make(name, num_envs=2, backend=backend)
         return
     _brax_builds_and_steps(name, backend)
+
+
+class CountingScripted(Scripted):
+    """Scripted, counting how often its `reset` is traced (or run): a compiled step that resets traces it."""
+
+    resets = 0
+
+    def reset(self, rng):
+        CountingScripted.resets += 1
+        return super().reset(rng)
+
+
+def test_pool_reset_restarts_from_the_initial_draws_and_compiles_no_reset():
+    n, length = 8, 3
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(CountingScripted(), length), n), reset="pool")
+    state = env.reset(jax.random.key(4))
+    pool_ids = np.asarray(state.obs[:, 1])
+    assert len(set(pool_ids.tolist())) == n  # n distinct initial draws
+    CountingScripted.resets = 0
+    step = jax.jit(env.step)
+    ids, restarts = pool_ids, []
+    for t in range(1, 4 * length + 1):
+        state = step(state, jnp.zeros((n, 1)))
+        np.testing.assert_array_equal(state.info["final_obs"][:, 1], ids)  # the transition's own episode
+        if t % length:
+            np.testing.assert_array_equal(state.done, np.zeros(n))
+            continue
+        np.testing.assert_array_equal(state.done, np.ones(n))
+        np.testing.assert_array_equal(state.info["truncation"], np.ones(n))  # still a time limit: bootstrap
+        np.testing.assert_array_equal(state.info["final_obs"][:, 0], np.full(n, length))  # the true last obs
+        np.testing.assert_array_equal(state.obs[:, 0], np.zeros(n))  # the policy sees a new episode's start
+        np.testing.assert_array_equal(state.info["steps"], np.zeros(n))  # the reset's info, from the same draw
+        ids = np.asarray(state.obs[:, 1])
+        assert np.isin(ids, pool_ids).all()  # a member of the pool, not a new draw
+        restarts.append(ids)
+    assert CountingScripted.resets == 0  # the compiled step never traced the env's reset
+    np.testing.assert_array_equal(state.info["reset_pool"]["obs"][:, 1], pool_ids)  # the pool does not drift
+    restarts = np.stack(restarts)  # (4, n)
+    assert (restarts != pool_ids).any(axis=1).all()  # members picked at random, not each env's own first draw
+    assert len(set(restarts.ravel().tolist())) > n // 2  # and spread over the pool
+
+
+def test_fresh_reset_compiles_the_envs_reset_into_the_step():
+    """The counter above can fail: with fresh resets the same trace does run the env's reset."""
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(CountingScripted(), 3), 2))
+    state = env.reset(jax.random.key(4))
+    CountingScripted.resets = 0
+    jax.jit(env.step).lower(state, jnp.zeros((2, 1)))
+    assert CountingScripted.resets == 1
+
+
+def test_unknown_reset_mode_is_refused():
+    with pytest.raises(ValueError, match=r"env.reset='cached' is invalid: must be one of \('fresh', 'pool'\)"):
+        AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), 3), 2), reset="cached")

@@ -104,10 +104,11 @@ def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     assert "no_such_key" in result.stderr
 
 
-def test_resume_continues_to_the_same_result(tmp_path):
-    full = run(tiny_cfg(tmp_path / "full"))
-    part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512"))
-    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part"), resolve=True)
+@pytest.mark.parametrize("reset", ["fresh", "pool"])  # pool: the initial-state pool is in the checkpoint too
+def test_resume_continues_to_the_same_result(tmp_path, reset):
+    full = run(tiny_cfg(tmp_path / "full", f"env.reset={reset}"))
+    part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512", f"env.reset={reset}"))
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part", f"env.reset={reset}"), resolve=True)
     cfg["resume"] = str(part)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -273,6 +274,7 @@ def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
     for key, value in chosen["algo"].items():
         assert cfg.algo[key] == (list(value) if isinstance(value, tuple) else value), (env_name, key)
     assert cfg.algo.n_dropped_per_critic == bench.D_PER_CRITIC[env_name]
+    assert cfg.env.reset == bench.DEFAULT_RESET, env_name
     assert cfg.algo.n_quantiles == 25 and cfg.algo.actor_hidden == [256, 256]
 
 

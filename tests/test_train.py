@@ -223,3 +223,29 @@ def test_resume_from_checkpoint_equals_uninterrupted(tmp_path):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bitwise
     np.testing.assert_array_equal(m1["critic_loss"], m2["critic_loss"])
+
+
+class CountingLifetime(Lifetime):
+    resets = 0
+
+    def reset(self, rng):
+        CountingLifetime.resets += 1
+        return super().reset(rng)
+
+
+@pytest.mark.parametrize("reset", ["fresh", "pool"])
+def test_evaluation_of_an_auto_reset_env_compiles_no_reset(reset):
+    """Evaluation counts first episodes only: its program holds the one initial reset, not the auto-reset's."""
+    n, limit = 16, 6
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(CountingLifetime(), episode_length=limit), n), reset=reset)
+    agent = make_tqc(SMALL, Lifetime.observation_size, Lifetime.action_size)
+    cfg = TrainConfig(num_envs=n, batch_size=8, buffer_capacity=1000, warmup_steps=0, learning_starts=0)
+    trainer = make_trainer(env, env, agent, cfg, eval_episode_length=limit)
+    state = trainer.init(jax.random.key(0))
+    key = jax.random.key(7)
+    expected = np.minimum(np.asarray(env.reset(key).obs[:, 1]), limit)  # the auto-reset env's own first episodes
+    CountingLifetime.resets = 0
+    out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
+    assert CountingLifetime.resets == 1  # traced once: the initial reset (the auto-reset's step would add one)
+    assert float(out["eval_return_mean"]) == pytest.approx(expected.mean())
+    assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())

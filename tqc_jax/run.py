@@ -58,7 +58,7 @@ def build(cfg: Any):
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
     env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
-                  action_repeat=env_cfg.get("action_repeat", 1),
+                  action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)
@@ -69,8 +69,8 @@ def build(cfg: Any):
 
 def env_options(env_cfg: dict) -> dict:
     """The `env` group's keys for the environment itself (Playground's task, the AUV's reward, ...): all
-    but the name and what our wrappers take (episode_length, backend, action_repeat)."""
-    return {k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat")}
+    but the name and what our wrappers take (episode_length, backend, action_repeat, reset)."""
+    return {k: v for k, v in env_cfg.items() if k not in ("name", "episode_length", "backend", "action_repeat", "reset")}
 
 
 def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> None:

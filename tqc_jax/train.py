@@ -200,19 +200,24 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
     def policy(actor_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
         return agent.act(actor_params, normalizer(stats)(obs), deterministic=True)
 
+    # looked up on the class: a wrapper around an auto-reset env forwards attributes to it, and would lose its own step
+    stepper = eval_env.without_autoreset() if hasattr(type(eval_env), "without_autoreset") else eval_env
+
     def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
         """Deterministic policy on `eval_env` for one episode per eval env: return and length stats.
         With `eval_early_exit`, stepping stops once every eval env has ended its first episode (early
         policies that fall at once cost a few steps, not `eval_episode_length`); the stop is checked
-        every `chunk` steps, so a GPU reads the predicate back once a chunk, not once a step."""
-        env_state = eval_env.reset(key)
+        every `chunk` steps, so a GPU reads the predicate back once a chunk, not once a step.
+        An auto-reset `eval_env` is stepped without its resets (`without_autoreset`): only first
+        episodes count, and the env's `reset` left out of the loop is compile time saved."""
+        env_state = stepper.reset(key)
         n = env_state.obs.shape[0]
 
         def step(carry, _):
             t, env_state, ret, length, alive = carry
             alive = alive * (t < eval_episode_length)  # a last chunk's steps past the limit count for nothing
             action = policy(agent_state.actor_params, stats, env_state.obs)
-            env_state = eval_env.step(env_state, action)
+            env_state = stepper.step(env_state, action)
             ret = ret + jnp.where(alive > 0, env_state.reward, 0.0)  # later episodes of the env count for nothing
             length = length + alive
             alive = alive * (1.0 - env_state.done)

@@ -10,6 +10,7 @@ env:
   name: auv
   episode_length: 400    # 20 s at 0.05 s per step
   backend: null          # pure JAX
+  reset: fresh  # every reset draws a new target: the goal is part of the initial state ("pool" would train on num_envs targets only)
   action_repeat: 1
   reward: tracking       # tracking | energy | power_budget
 total_env_steps: 3000000

@@ -6,6 +6,7 @@ env:
   name: hopper
   episode_length: 1000
   backend: positional
+  reset: pool   # an ended env restarts from a random one of the num_envs initial states drawn at start: no reset in the compiled step (envs/wrappers.py; "fresh" draws anew)
   action_repeat: 1
 total_env_steps: 5000000
 num_envs: 128

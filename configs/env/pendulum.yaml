@@ -4,6 +4,7 @@ env:
   name: pendulum
   episode_length: 200
   backend: null
+  reset: fresh  # a new initial state at every reset ("pool": a random one of the num_envs drawn at start)
   action_repeat: 1
 total_env_steps: 24000
 num_envs: 16

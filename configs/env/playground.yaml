@@ -7,6 +7,7 @@ env:
   task: CheetahRun
   episode_length: 1000   # our EpisodeWrapper truncates (bootstrapped); the Playground env itself never does
   backend: null          # MJX, impl='jax'
+  reset: fresh  # many tasks draw their goal at reset: "pool" would train on num_envs goals only
   action_repeat: 1       # as Playground's DM Control configs (one step = ctrl_dt / sim_dt physics substeps)
 total_env_steps: 5000000
 num_envs: 128

@@ -4,6 +4,7 @@ env:
   name: reacher
   episode_length: 1000
   backend: positional
+  reset: fresh  # every reset draws a new target: the goal is part of the initial state ("pool" would train on num_envs targets only)
   action_repeat: 1
 total_env_steps: 5000000
 num_envs: 1024
