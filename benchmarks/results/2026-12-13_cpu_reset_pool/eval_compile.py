@@ -1,5 +1,8 @@
+"""Evaluate's compile with the auto-reset stepped (as before b1edab5) vs without it (one-off script, CPU, 2026-12-13)."""
 import sys, time, jax
-sys.path[:0] = ["/work/main", "/work/main/benchmarks"]
+from pathlib import Path
+ROOT = Path(__file__).resolve().parents[3]
+sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 import envs
 from envs.wrappers import Wrapper
 from tqc_jax.config import TQCConfig
