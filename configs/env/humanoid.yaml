@@ -1,6 +1,7 @@
 # @package _global_
-# Brax humanoid. NOT tuned: the 70 s benchmark budget ended before humanoid learned (BENCHMARKS.md); this is
-# ant's tuned loop (preset C of benchmarks/trainer_vs_brax.py) as the starting point. d = 2 as the paper's humanoid.
+# Brax humanoid: ant's tuned loop (preset C of benchmarks/trainer_vs_brax.py), not searched for humanoid. On one
+# H200 (2026-12-13, seed 0, fresh resets) it reached 3,600 at 77 s from start and 7,933 at 542 s, with eval
+# returns that swing (BENCHMARKS.md). d = 2 as the paper's humanoid.
 env:
   name: humanoid
   episode_length: 1000
