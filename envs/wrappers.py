@@ -146,13 +146,20 @@ class AutoResetWrapper(Wrapper):
         self.num_envs = env.num_envs
         self.reset_mode = reset
 
-    def reset(self, rng: jax.Array):
+    def first_state(self, rng: jax.Array):
+        """The envs' initial states, with this wrapper's info: `final_obs` and each env's `reset_key`."""
         rng, reset_rng = jax.random.split(rng)
         state = self.env.reset(reset_rng)
-        info = dict(state.info, final_obs=state.obs, reset_key=jax.random.split(rng, self.num_envs))
+        return state.replace(info=dict(state.info, final_obs=state.obs,
+                                       reset_key=jax.random.split(rng, self.num_envs)))
+
+    def reset(self, rng: jax.Array):
+        state = self.first_state(rng)
         if self.reset_mode == "pool":
-            info["reset_pool"] = dict(pipeline_state=state.pipeline_state, obs=state.obs, info=dict(state.info))
-        return state.replace(info=info)
+            inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key")}
+            pool = dict(pipeline_state=state.pipeline_state, obs=state.obs, info=inner_info)
+            state = state.replace(info=dict(state.info, reset_pool=pool))
+        return state
 
     def step(self, state, action: jax.Array):
         reset_key = state.info["reset_key"]
@@ -197,10 +204,7 @@ class NoAutoReset(Wrapper):
         self.num_envs = env.num_envs
 
     def reset(self, rng: jax.Array):
-        rng, reset_rng = jax.random.split(rng)
-        state = self.env.env.reset(reset_rng)
-        info = dict(state.info, final_obs=state.obs, reset_key=jax.random.split(rng, self.num_envs))
-        return state.replace(info=info)
+        return self.env.first_state(rng)
 
     def step(self, state, action: jax.Array):
         kept = {k: state.info[k] for k in ("final_obs", "reset_key")}
