@@ -50,10 +50,18 @@ def test_buffer_gets_true_final_obs_and_discounts():
 def test_iteration_compiles_once_and_learns_after_learning_starts():
     cfg, trainer = scripted_trainer(learning_starts=40)
     state = trainer.init(jax.random.key(1))
+    def host(tree):
+        return jax.tree.map(lambda x: np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+            x.dtype, jax.dtypes.prng_key) else x), tree)
+
+    initial_agent = host(state.agent)
     learning = []
-    for _ in range(5):
+    for i in range(5):
         state, metrics = trainer.iteration(state)
         learning.append(bool(metrics["learning"]))
+        if i == 0:  # before learning starts the updates are computed and dropped: the learner is bitwise unchanged
+            jax.tree.map(np.testing.assert_array_equal, host(state.agent), initial_agent)
+            assert all(float(metrics[k]) == 0.0 for k in ("critic_loss", "actor_loss"))
     assert trainer.iteration._cache_size() == 1
     assert learning == [False, True, True, True, True]  # 20 env steps per iteration; starts at 40
     assert int(state.agent.step) == 4 * cfg.updates_per_iteration

@@ -180,12 +180,15 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
         key, learn_key = jax.random.split(state.key)
         learning = state.env_steps >= max(cfg.learning_starts, 1)
-        agent_state, metrics = jax.lax.cond(
-            learning,
-            lambda s: learn(s),
-            lambda s: (s.agent, jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: learn(s)[1]))),
-            state._replace(key=learn_key),
-        )
+        # No lax.cond: the updates always run and a select keeps the old learner before learning starts.
+        # XLA on a GPU runs a conditional by copying its predicate to the host and waiting for it mid-program,
+        # which stops the host from queueing the next iteration's kernels while this one runs (a scan's
+        # known trip count needs no such read). The price is the warm-up iterations' updates, computed and
+        # discarded: before `learning_starts` the buffer always holds this iteration's transitions (added
+        # above), so they are finite, and the select drops them whatever they are.
+        new_agent, new_metrics = learn(state._replace(key=learn_key))
+        agent_state = jax.tree.map(lambda new, old: jnp.where(learning, new, old), new_agent, state.agent)
+        metrics = jax.tree.map(lambda m: jnp.where(learning, m, jnp.zeros_like(m)), new_metrics)
         episodes = jnp.sum(n_done)
         metrics = dict(
             metrics,
