@@ -130,8 +130,8 @@ class AutoResetWrapper(Wrapper):
     `reward`, `done`, `info['truncation']` describe that transition.
 
     `reset="fresh"`: every reset draws a new initial state, so the env's `reset` is part of every
-    compiled step (for Brax's humanoid on the positional backend it is 40% of the step's compile time
-    on a CPU and about 9% of its run time at 4096 envs on a GPU). `reset="pool"`: `reset(rng)` draws
+    compiled step (for Brax's humanoid on the positional backend, about a third of the step's compile
+    time on a CPU and about 9% of its run time at 4096 envs on a GPU). `reset="pool"`: `reset(rng)` draws
     `num_envs` initial states once and keeps them in `info['reset_pool']`; an env that ends restarts
     from a pool member picked uniformly at random (its own key), so the step holds no `reset`. Brax's
     own wrapper restarts each env from its one cached first state; the pool keeps the `num_envs`
