@@ -13,9 +13,9 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
          time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
          `--sequential-compile` one after the other: the iteration's, then eval's), env steps/s of
-         the whole loop, the mean iteration time before learning starts (env stepping, buffer write,
-         normaliser: the "env" share) and after (env + learning), so
-         env share = t_env_iteration / t_full_iteration.
+         the whole loop, the median time of the iteration without its updates (`trainer.collect`: env
+         stepping, buffer write, normaliser; compiled and timed after the budget) and of a learning
+         iteration, so env share = t_env_iteration / t_full_iteration.
   probe  raw stepping at 4096 envs (random actions, 100-step jitted scan) through our wrappers with
          fresh resets (what training uses), and with the auto-reset taken out (pure stepping), so the
          cost of drawing a fresh initial state for every finished episode is visible.
@@ -309,7 +309,17 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         xs = xs[1:] if len(xs) > 3 else xs  # the first call after compile pays one-off costs
         return float(np.median(xs)) if xs else float("nan")
 
-    t_env, t_full = med(env_iter_times), med(full_iter_times)
+    # the env share: the iteration without its updates (trainer.collect), compiled and timed after the budget,
+    # outside every figure above; warm-up iterations compute their updates too (no lax.cond), so they cannot tell it
+    tc = time.perf_counter()
+    collect = trainer.collect.lower(state).compile()
+    collect_compile_s = time.perf_counter() - tc
+    collect_times = []
+    for _ in range(8):
+        ti = time.perf_counter()
+        state = jax.block_until_ready(collect(state))
+        collect_times.append(time.perf_counter() - ti)
+    t_env, t_full = med(collect_times), med(full_iter_times)
     learn_wall = float(np.sum(full_iter_times))
     return dict(
         name=f"ours_{task}_{preset_name}_{backend}_s{seed}", impl="tqc_jax", task=task, preset=preset_name,
@@ -322,7 +332,8 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,
         env_steps_per_s_loop=steps / max(float(np.sum(env_iter_times)) + learn_wall, 1e-9),
-        t_env_iteration_s=t_env, t_full_iteration_s=t_full, env_share=t_env / t_full if t_full == t_full else None,
+        t_env_iteration_s=t_env, t_full_iteration_s=t_full, collect_compile_s=collect_compile_s,
+        t_warmup_iteration_s=med(env_iter_times), env_share=t_env / t_full if t_full == t_full else None,
         updates_per_s=cfg.updates_per_iteration / t_full if t_full == t_full else None,
         buffer_gb=buffer_gb, memory_after_compile=memory, memory_at_end=peak, curve=curve,
         train_returns=train_returns[:: max(1, len(train_returns) // 300)],

@@ -110,6 +110,9 @@ class Trainer(NamedTuple):
     iteration: Callable[[TrainState], tuple[TrainState, dict]]  # jitted, state donated
     evaluate: Callable[[AgentState, RunningStats, jax.Array], dict]  # jitted
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
+    # jitted, state donated: the iteration without its updates (env steps, buffer write, normaliser), so a
+    # benchmark can time what stepping the envs costs; compiled only when called
+    collect: Callable[[TrainState], TrainState] | None = None
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
@@ -174,10 +177,14 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         agent_state, metrics = jax.lax.scan(agent.update_fn, state.agent, batches, unroll=cfg.scan_unroll)
         return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-    def iteration(state: TrainState) -> tuple[TrainState, dict]:
+    def collect_steps(state: TrainState):
         state, (transitions, (n_done, return_sum)) = jax.lax.scan(env_step, state, None, length=cfg.unroll_length)
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)  # (T·num_envs, ...)
         state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
+        return state, n_done, return_sum
+
+    def iteration(state: TrainState) -> tuple[TrainState, dict]:
+        state, n_done, return_sum = collect_steps(state)
         key, learn_key = jax.random.split(state.key)
         learning = state.env_steps >= max(cfg.learning_starts, 1)
         # No lax.cond: the updates always run and a select keeps the old learner before learning starts.
@@ -250,6 +257,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         iteration=jax.jit(iteration, donate_argnums=0),
         evaluate=jax.jit(evaluate),
         policy=policy,
+        collect=jax.jit(lambda state: collect_steps(state)[0], donate_argnums=0),
     )
 
 
