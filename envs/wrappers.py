@@ -120,6 +120,12 @@ class VmapWrapper(Wrapper):
 
 
 RESET_MODES = ("fresh", "pool")
+_OWN_INFO = ("final_obs", "reset_key", "reset_pool")  # the info keys AutoResetWrapper adds on top of the env's
+
+
+def _inner_info(info: dict) -> dict:
+    """`info` without the keys AutoResetWrapper adds: what the wrapped env put there itself."""
+    return {k: v for k, v in info.items() if k not in _OWN_INFO}
 
 
 class AutoResetWrapper(Wrapper):
@@ -156,16 +162,14 @@ class AutoResetWrapper(Wrapper):
     def reset(self, rng: jax.Array):
         state = self.first_state(rng)
         if self.reset_mode == "pool":
-            inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key")}
-            pool = dict(pipeline_state=state.pipeline_state, obs=state.obs, info=inner_info)
+            pool = dict(pipeline_state=state.pipeline_state, obs=state.obs, info=_inner_info(state.info))
             state = state.replace(info=dict(state.info, reset_pool=pool))
         return state
 
     def step(self, state, action: jax.Array):
         reset_key = state.info["reset_key"]
-        pool = state.info.get("reset_pool")
-        inner_info = {k: v for k, v in state.info.items() if k not in ("final_obs", "reset_key", "reset_pool")}
-        stepped = self.env.step(state.replace(info=inner_info), action)
+        pool = state.info["reset_pool"] if self.reset_mode == "pool" else None
+        stepped = self.env.step(state.replace(info=_inner_info(state.info)), action)
         keys = jax.vmap(jax.random.split)(reset_key)  # (num_envs, 2)
         if pool is None:
             fresh = self.env.reset_each(keys[:, 0])
@@ -207,7 +211,5 @@ class NoAutoReset(Wrapper):
         return self.env.first_state(rng)
 
     def step(self, state, action: jax.Array):
-        kept = {k: state.info[k] for k in ("final_obs", "reset_key")}
-        inner_info = {k: v for k, v in state.info.items() if k not in kept}
-        stepped = self.env.env.step(state.replace(info=inner_info), action)
-        return stepped.replace(info=dict(stepped.info, final_obs=stepped.obs, reset_key=kept["reset_key"]))
+        stepped = self.env.env.step(state.replace(info=_inner_info(state.info)), action)
+        return stepped.replace(info=dict(stepped.info, final_obs=stepped.obs, reset_key=state.info["reset_key"]))
