@@ -12,7 +12,9 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          evaluation (128 envs, deterministic, always 1000 steps as Brax's evaluator) runs every
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
          time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
-         `--sequential-compile` one after the other: the iteration's, then eval's), env steps/s of
+         `--sequential-compile` one after the other: the iteration's, then eval's; training starts once
+         init and the iteration are compiled and evaluate's compile goes on beside it, the evaluations due
+         meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
          the whole loop, the median time of the iteration without its updates (`trainer.collect`: env
          stepping, buffer write, normaliser; compiled and timed after the budget) and of a learning
          iteration, so env share = t_env_iteration / t_full_iteration.
@@ -223,7 +225,7 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET) -> tuple:
 
 
 def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
-               concurrent_compile: bool = True, reset: str = DEFAULT_RESET) -> dict:
+               concurrent_compile: bool = True, reset: str = DEFAULT_RESET, background_eval: bool = True) -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -232,7 +234,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     from tqc_jax import buffer
     from tqc_jax.run import use_compilation_cache
     from tqc_jax.tqc import make_tqc  # noqa: F401 - as envs
-    from tqc_jax.train import compile_concurrently
+    from tqc_jax.train import compile_concurrently, ready
 
     cache_entries = None
     if cache:  # a seed sweep's later runs: programs come from the persistent cache the earlier ones filled
@@ -243,10 +245,11 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
-    if concurrent_compile:  # as `tqc_jax.run` does: init, iteration and evaluate compile at once
+    eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
+    if concurrent_compile:  # as `tqc_jax.run` does: the three compile at once, training starts before evaluate's ends
         tc = time.perf_counter()
-        compiled = compile_concurrently(trainer, jax.random.key(seed))
-        compile_s, eval_compile_s = time.perf_counter() - tc, 0.0  # eval's compile is inside compile_s
+        compiled = compile_concurrently(trainer, jax.random.key(seed), wait_for_evaluate=not background_eval)
+        compile_s, eval_compile_s = time.perf_counter() - tc, 0.0  # eval's compile is inside compile_s or behind it
         state = compiled.init(jax.random.key(seed))
         jax.block_until_ready(state)
         iteration, evaluate = compiled.iteration, compiled.evaluate
@@ -277,7 +280,11 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     steps = 0
     while True:
         now = time.perf_counter() - t0
-        if now >= next_eval or now >= budget:
+        if eval_ready_s is None and ready(evaluate):
+            eval_ready_s = now
+        # an evaluation due while evaluate still compiles in the background waits for it, training on
+        # (only the budget's last one waits for the compile)
+        if (now >= next_eval and eval_ready_s is not None) or now >= budget:
             te = time.perf_counter()
             result = jax.device_get(evaluate(state.agent, state.obs_stats, jax.random.fold_in(eval_key, steps)))
             eval_time += time.perf_counter() - te
@@ -328,6 +335,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
         compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
+        background_eval_compile=background_eval and concurrent_compile, eval_ready_s=eval_ready_s,  # earlier: waited
         cache_entries_at_start=cache_entries, compile_s=compile_s,
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,
@@ -410,13 +418,15 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--name", default=None)
     p.add_argument("--sequential-compile", action="store_true")
     p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"])
+    p.add_argument("--wait-for-eval-compile", action="store_true")
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
             result = child_brax(a.what, a.quick, a.budget_s)
         elif a.kind == "ours":
             result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache,
-                                concurrent_compile=not a.sequential_compile, reset=a.reset)
+                                concurrent_compile=not a.sequential_compile, reset=a.reset,
+                                background_eval=not a.wait_for_eval_compile)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -534,6 +544,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"],
                    help="ours: the training envs' reset (envs.make's `reset`): a fresh initial state at every "
                         "reset, or a random one of a pool drawn at the start (no reset compiled into the step)")
+    p.add_argument("--wait-for-eval-compile", action="store_true",
+                   help="ours: start training only once evaluate is compiled too (before this option existed, "
+                        "always); by default training starts when init and the iteration are, as in tqc_jax.run")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -549,6 +562,7 @@ def main(argv: list[str]) -> None:
         cache = ["--compilation-cache", a.compilation_cache] if a.compilation_cache else []
         cache += ["--sequential-compile"] if a.sequential_compile else []
         cache += ["--reset", a.reset]
+        cache += ["--wait-for-eval-compile"] if a.wait_for_eval_compile else []
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

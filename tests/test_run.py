@@ -355,3 +355,65 @@ def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, mon
     run_module.save_on_interrupt(tmp_path, lambda: (512, None), {})
     assert "interrupted at env step 512" in capsys.readouterr().out
     assert (tmp_path / "checkpoints" / "step_512").is_dir()
+
+
+def test_metrics_log_holds_rows_while_evaluate_compiles_then_writes_them_in_order(tmp_path):
+    """Evaluations due before the background compile ends wait with a copy of their agent: once the program
+    is ready, the rows come out in step order with the values of the agent at their step, not the latest."""
+    from concurrent.futures import Future
+
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import _Compiled
+
+    jitted = jax.jit(lambda agent, stats, key: {"eval_return_mean": agent["w"].sum() + stats,
+                                                 "eval_length_mean": jax.random.uniform(key)})
+    future = Future()
+    log = _MetricsLog(tmp_path / "metrics.csv", None, _Compiled(jitted, future))
+    donate = jax.jit(lambda a: {"w": a["w"] + 1.0}, donate_argnums=0)  # as the iteration donates the state
+    agent, keys = {"w": jnp.zeros(3)}, [jax.random.key(i) for i in range(3)]
+    for step in range(3):
+        log.add({"env_steps": step, "critic_loss": 0.5}, (agent, jnp.float32(step), keys[step]) if step != 1 else None)
+        agent = donate(agent)  # the queued copy must survive this
+    assert not (tmp_path / "metrics.csv").exists() and len(log.pending) == 3  # nothing written while compiling
+    future.set_result(jitted.lower({"w": jnp.zeros(3)}, jnp.float32(0), keys[0]).compile())
+    log.add({"env_steps": 3, "critic_loss": 0.5}, (agent, jnp.float32(3), keys[0]))
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [0, 1, 2, 3]
+    # agent w = step at each step, 3 entries: return = 3 * step + step
+    assert [r["eval_return_mean"] for r in rows] == ["0.0", "", "8.0", "12.0"]
+    expected = [float(jax.random.uniform(k)) for k in (keys[0], keys[2], keys[0])]
+    assert [float(r["eval_length_mean"]) for r in rows if r["eval_length_mean"]] == pytest.approx(expected)
+    assert jitted._cache_size() == 0 and not log.pending
+
+
+def test_metrics_log_on_the_way_out_writes_queued_rows_without_waiting_for_the_compile(tmp_path):
+    from concurrent.futures import Future
+
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import _Compiled
+
+    log = _MetricsLog(tmp_path / "metrics.csv", None, _Compiled(jax.jit(lambda *a: {}), Future()))
+    log.add({"env_steps": 1, "critic_loss": 0.25}, ({"w": jnp.zeros(1)}, 0.0, jax.random.key(0)))
+    log.close()  # a NaN or an interrupt: the training rows are kept, the evaluation that never ran is not made up
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert rows == [{"env_steps": "1", "critic_loss": "0.25"}]
+
+
+def test_metrics_log_waits_for_the_compile_rather_than_queue_without_bound(tmp_path):
+    import threading
+    from concurrent.futures import Future
+
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import _Compiled
+
+    jitted = jax.jit(lambda w, s, k: {"eval_return_mean": w.sum()})
+    future = Future()
+    log = _MetricsLog(tmp_path / "metrics.csv", None, _Compiled(jitted, future), max_pending=2)
+    args = (jnp.ones(2), 0.0, jax.random.key(0))
+    log.add({"env_steps": 1}, args)
+    log.add({"env_steps": 2}, args)
+    assert len(log.pending) == 2
+    threading.Timer(0.2, lambda: future.set_result(jitted.lower(*args).compile())).start()
+    log.add({"env_steps": 3}, args)  # the third waiting evaluation: waits for the program, then writes all
+    assert not log.pending
+    assert [r["eval_return_mean"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["2.0"] * 3

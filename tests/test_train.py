@@ -112,6 +112,41 @@ def test_a_precompiled_program_falls_back_to_jit_for_other_argument_types():
     assert program.compiled is None and jitted._cache_size() == 1
 
 
+def test_evaluate_can_go_on_compiling_while_training_starts():
+    """wait_for_evaluate=False: init and iteration are compiled on return; evaluate finishes in the background,
+    then gives the jitted result, and a call before it is ready waits for it instead of failing."""
+    from tqc_jax.train import ready
+
+    _, trainer = scripted_trainer(learning_starts=20)
+    compiled = compile_concurrently(trainer, jax.random.key(3), wait_for_evaluate=False)
+    assert compiled.init.compiled is not None and compiled.iteration.compiled is not None
+    state, _ = compiled.iteration(compiled.init(jax.random.key(3)))  # runs while evaluate may still compile
+    key = jax.random.fold_in(jax.random.key(4), 7)
+    ev = compiled.evaluate(state.agent, state.obs_stats, key)  # waits for the compile if it is not done
+    assert ready(compiled.evaluate) and compiled.evaluate.jitted._cache_size() == 0  # the AOT program ran
+    assert jax.tree.map(float, ev) == jax.tree.map(float, trainer.evaluate(state.agent, state.obs_stats, key))
+    assert ready(trainer.evaluate)  # a plain jit function counts as ready
+
+
+def test_a_program_compiling_in_the_background_is_not_ready_and_a_call_waits_for_it():
+    from concurrent.futures import Future
+
+    from tqc_jax.train import _Compiled, ready
+
+    jitted = jax.jit(lambda x: x + 1.0)
+    future = Future()
+    program = _Compiled(jitted, future)
+    assert not ready(program)
+    future.set_result(jitted.lower(jnp.zeros(2)).compile())
+    assert ready(program)
+    np.testing.assert_array_equal(program(jnp.zeros(2)), 1.0)
+    assert jitted._cache_size() == 0  # the compiled program ran, jit compiled nothing
+    failing = Future()
+    failing.set_exception(RuntimeError("out of memory while compiling"))
+    with pytest.raises(RuntimeError, match="out of memory while compiling"):  # a failed compile surfaces at the call
+        _Compiled(jitted, failing)(jnp.zeros(2))
+
+
 class Lifetime:
     """Reward 1 a step; the episode terminates after a lifetime L in 1..9 drawn at reset (obs[1])."""
 

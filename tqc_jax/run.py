@@ -28,7 +28,7 @@ from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
 from tqc_jax.tqc import make_tqc
-from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
+from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer, ready
 
 _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
 
@@ -201,7 +201,7 @@ def run(cfg: Any) -> Path:
         _write_config(run_dir / "config.yaml", cfg)
     key = initial_key(train_cfg)
     if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
-        trainer = compile_concurrently(trainer, key)
+        trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
     state = trainer.init(key)
     if resume:
         found = checkpoint.latest(run_dir / "checkpoints")
@@ -211,8 +211,8 @@ def run(cfg: Any) -> Path:
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
         return run_dir
-    writer = _tensorboard(run_dir / "tb")
     csv_path = run_dir / "metrics.csv"
+    log = _MetricsLog(csv_path, _tensorboard(run_dir / "tb"), trainer.evaluate)
     per_iteration = train_cfg.env_steps_per_iteration
     n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
     start_iteration = int(state.env_steps) // per_iteration
@@ -220,7 +220,7 @@ def run(cfg: Any) -> Path:
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
     print(f"run_dir {run_dir}: {n_iterations} iterations of {per_iteration} env steps, "
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
-    t0, last_eval = time.time(), float("nan")
+    t0 = time.time()
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
     interrupt = DeferredInterrupt().install()
@@ -230,34 +230,78 @@ def run(cfg: Any) -> Path:
             state, metrics = trainer.iteration(state)
             done_it = it + 1
             if progress is not None and progress.due():  # one small device sync a second at most
-                progress.show(int(state.env_steps), last_eval)
+                progress.show(int(state.env_steps), log.last_eval)
             if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
                 step = int(state.env_steps)
                 row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
                 _check_finite(step, row, state.env_state.obs)
+                evaluation = None
                 if done_it % eval_every == 0 or done_it == n_iterations:
                     k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
-                    row.update(_scalars(trainer.evaluate(state.agent, state.obs_stats, k)))
-                    last_eval = row["eval_return_mean"]
-                _append_csv(csv_path, row)
-                if writer is not None:
-                    for k, v in row.items():
-                        if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
-                            writer.add_scalar(k, v, step)
-                    writer.flush()
+                    evaluation = (state.agent, state.obs_stats, k)
+                log.add(row, evaluation, wait=done_it == n_iterations)
                 if done_it % checkpoint_every == 0 or done_it == n_iterations:
                     save_state(run_dir / "checkpoints", step, state, cfg)
                 if progress is not None:
-                    progress.show(step, last_eval, newline=True)
+                    progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
+        log.close()
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
         raise
     finally:
         interrupt.restore()
-        if writer is not None:
-            writer.close()
+        log.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
+
+
+class _MetricsLog:
+    """metrics.csv and TensorBoard rows, written in step order.
+
+    `evaluate` may still be compiling in the background when the first evaluations come due (`tqc_jax.run`
+    starts training as soon as the iteration is compiled). Such an evaluation waits in a queue with a copy
+    of the agent it is for, and the rows from it on are written, evaluations included, once the program is
+    ready: the files are the same as if training had waited for the compile, and only the writing is later.
+    More than `max_pending` waiting evaluations, or `wait=True` (the last row), wait for the compile.
+    """
+
+    def __init__(self, csv_path: Path, writer: Any, evaluate: Callable, max_pending: int = 8):
+        self.csv_path, self.writer, self.evaluate, self.max_pending = csv_path, writer, evaluate, max_pending
+        self.pending: list[tuple[dict, Any]] = []
+        self.last_eval = float("nan")
+
+    def add(self, row: dict, evaluation: tuple | None = None, wait: bool = False) -> None:
+        """Log `row`; `evaluation` = the (agent, obs_stats, key) to evaluate into it."""
+        if evaluation is not None and not (ready(self.evaluate) and not self.pending):
+            # copied: the next iteration donates the state these arrays belong to
+            evaluation = jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, evaluation)
+        self.pending.append((row, evaluation))
+        waiting = sum(e is not None for _, e in self.pending)
+        self.flush(wait=wait or waiting > self.max_pending)
+
+    def flush(self, wait: bool = False, evaluate: bool = True) -> None:
+        """Write the queued rows once `evaluate` is ready (at once, waiting for it, with `wait`).
+        `evaluate=False` writes them now without the evaluations still to run (a run on its way out)."""
+        if not self.pending or (evaluate and not (wait or ready(self.evaluate))):
+            return
+        for row, evaluation in self.pending:
+            if evaluation is not None and evaluate:
+                row.update(_scalars(self.evaluate(*evaluation)))
+                self.last_eval = row["eval_return_mean"]
+            _append_csv(self.csv_path, row)
+            if self.writer is not None:
+                for k, v in row.items():
+                    if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
+                        self.writer.add_scalar(k, v, row["env_steps"])
+                self.writer.flush()
+        self.pending = []
+
+    def close(self) -> None:
+        """Write what is queued, evaluated if the program is ready (not waiting for it), and close TensorBoard."""
+        self.flush(evaluate=ready(self.evaluate))
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 class _Progress:

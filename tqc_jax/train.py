@@ -264,12 +264,25 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
 class _Compiled:
     """An ahead-of-time compiled program that falls back to its `jax.jit` function for arguments of
     other types than it was compiled for (a resume from a checkpoint written by another version,
-    say), so precompiling never changes what a call does."""
+    say), so precompiling never changes what a call does.
+
+    `compiled` may also be a `concurrent.futures.Future` of the compiled program, still compiling in a
+    background thread: `ready()` says whether it has finished, and a call waits for it."""
 
     def __init__(self, jitted: Callable, compiled: Any):
         self.jitted, self.compiled = jitted, compiled
 
+    def ready(self) -> bool:
+        """False while the program is still compiling in the background (a call would wait for it)."""
+        from concurrent.futures import Future
+
+        return not isinstance(self.compiled, Future) or self.compiled.done()
+
     def __call__(self, *args):
+        from concurrent.futures import Future
+
+        if isinstance(self.compiled, Future):
+            self.compiled = self.compiled.result()  # waits, and raises what the compile raised
         if self.compiled is not None:
             try:
                 return self.compiled(*args)
@@ -286,20 +299,36 @@ class _Compiled:
         return int(self.compiled is not None) + self.jitted._cache_size()
 
 
-def compile_concurrently(trainer: Trainer, key: jax.Array) -> Trainer:
+def ready(program: Callable) -> bool:
+    """Whether calling `program` would run at once: False only for a `_Compiled` still compiling in the
+    background; a plain `jax.jit` function (which compiles at its first call) counts as ready."""
+    return program.ready() if isinstance(program, _Compiled) else True
+
+
+def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bool = True) -> Trainer:
     """`trainer` with `init`, `iteration` and `evaluate` compiled ahead of time, the three at once.
 
     XLA releases the GIL while it compiles, so the three programs compile in parallel threads: the
     run starts after the slowest of them instead of after their sum, and the first evaluation does
     not stop training to compile. The state's shapes come from `jax.eval_shape`, nothing runs.
+
+    With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled: `evaluate` goes
+    on compiling in the background (it is usually not the slowest, but training need not wait for it),
+    and `ready(trainer.evaluate)` says when it can run without waiting. Training then starts that much
+    sooner; a caller that evaluates on a schedule postpones the evaluations due before it is ready.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     state = jax.eval_shape(trainer.init, key)
     eval_key = jax.eval_shape(lambda k: jax.random.fold_in(k, 0), key)
     jobs = dict(init=(key,), iteration=(state,), evaluate=(state.agent, state.obs_stats, eval_key))
-    with ThreadPoolExecutor(len(jobs)) as pool:
+    pool = ThreadPoolExecutor(len(jobs), thread_name_prefix="compile")
+    try:
         futures = {name: pool.submit(lambda f, a: f.lower(*a).compile(), getattr(trainer, name), args)
                    for name, args in jobs.items()}
-        compiled = {name: _Compiled(getattr(trainer, name), f.result()) for name, f in futures.items()}
+        compiled = {name: _Compiled(getattr(trainer, name),
+                                    f if name == "evaluate" and not wait_for_evaluate else f.result())
+                    for name, f in futures.items()}
+    finally:
+        pool.shutdown(wait=wait_for_evaluate)  # without waiting, the evaluate thread finishes on its own
     return trainer._replace(**compiled)
