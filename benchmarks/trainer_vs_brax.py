@@ -13,8 +13,8 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
          time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
          `--sequential-compile` one after the other: the iteration's, then eval's; training starts once
-         init and the iteration are compiled and evaluate's compile goes on beside it, the evaluations due
-         meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
+         init and the iteration are compiled and evaluate is lowered and compiled after them, beside
+         training, the evaluations due meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
          the whole loop, the median time of the iteration without its updates (`trainer.collect`: env
          stepping, buffer write, normaliser; compiled and timed after the budget) and of a learning
          iteration, so env share = t_env_iteration / t_full_iteration.
@@ -246,9 +246,11 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
+    compile_timings: dict = {}  # each program's lowered / compiled time from compile_concurrently's start
     if concurrent_compile:  # as `tqc_jax.run` does: the three compile at once, training starts before evaluate's ends
         tc = time.perf_counter()
-        compiled = compile_concurrently(trainer, jax.random.key(seed), wait_for_evaluate=not background_eval)
+        compiled = compile_concurrently(trainer, jax.random.key(seed), wait_for_evaluate=not background_eval,
+                                        timings=compile_timings)
         compile_s, eval_compile_s = time.perf_counter() - tc, 0.0  # eval's compile is inside compile_s or behind it
         state = compiled.init(jax.random.key(seed))
         jax.block_until_ready(state)
@@ -336,6 +338,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
         compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
         background_eval_compile=background_eval and concurrent_compile, eval_ready_s=eval_ready_s,  # earlier: waited
+        compile_timings=compile_timings,  # filled in by the background thread too (evaluate's, when it ends)
         cache_entries_at_start=cache_entries, compile_s=compile_s,
         eval_compile_s=eval_compile_s, eval_time_s=eval_time, iterations=len(env_iter_times) + len(full_iter_times),
         env_steps=steps, env_steps_per_s_wall=steps / total,

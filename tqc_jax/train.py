@@ -305,27 +305,55 @@ def ready(program: Callable) -> bool:
     return program.ready() if isinstance(program, _Compiled) else True
 
 
-def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bool = True) -> Trainer:
+def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bool = True,
+                         timings: dict | None = None) -> Trainer:
     """`trainer` with `init`, `iteration` and `evaluate` compiled ahead of time, the three at once.
 
     XLA releases the GIL while it compiles, so the three programs compile in parallel threads: the
     run starts after the slowest of them instead of after their sum, and the first evaluation does
     not stop training to compile. The state's shapes come from `jax.eval_shape`, nothing runs.
+    Tracing and lowering are Python and hold the GIL, so they run here one program at a time, the
+    iteration's first (the slowest compile, on the start's critical path), each program's compile
+    starting as soon as it is lowered rather than after all three are.
 
-    With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled: `evaluate` goes
-    on compiling in the background (it is usually not the slowest, but training need not wait for it),
-    and `ready(trainer.evaluate)` says when it can run without waiting. Training then starts that much
-    sooner; a caller that evaluates on a schedule postpones the evaluations due before it is ready.
+    With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled, and `evaluate`
+    is lowered and compiled in a background thread only after the iteration's compile has ended, so it
+    does not slow the compiles training waits for (on a 2-core CPU, humanoid's training started at
+    43–45 s this way against 52–58 s with the three compiled at once; BENCHMARKS.md).
+    `ready(trainer.evaluate)` says when it can run without waiting; a caller that evaluates on a schedule
+    postpones the evaluations due before then.
+    `timings`, if given, receives `<name>_lowered_s` and `<name>_compiled_s` for each program: seconds
+    from this call's start (evaluate's compiled time once it is done, when it compiles in the background).
     """
+    import time
     from concurrent.futures import ThreadPoolExecutor
+
+    t0 = time.perf_counter()
+    timings = {} if timings is None else timings
+
+    def compile_(name: str, lowered: Any) -> Any:
+        out = lowered.compile()
+        timings[f"{name}_compiled_s"] = time.perf_counter() - t0
+        return out
 
     state = jax.eval_shape(trainer.init, key)
     eval_key = jax.eval_shape(lambda k: jax.random.fold_in(k, 0), key)
-    jobs = dict(init=(key,), iteration=(state,), evaluate=(state.agent, state.obs_stats, eval_key))
+    jobs = dict(iteration=(state,), init=(key,), evaluate=(state.agent, state.obs_stats, eval_key))
     pool = ThreadPoolExecutor(len(jobs), thread_name_prefix="compile")
     try:
-        futures = {name: pool.submit(lambda f, a: f.lower(*a).compile(), getattr(trainer, name), args)
-                   for name, args in jobs.items()}
+        futures = {}
+
+        def lower(name: str, args: tuple) -> Any:
+            lowered = getattr(trainer, name).lower(*args)
+            timings[f"{name}_lowered_s"] = time.perf_counter() - t0
+            return lowered
+
+        for name, args in jobs.items():  # lowered in turn (Python), compiled at once (XLA, no GIL)
+            if name == "evaluate" and not wait_for_evaluate:  # after the iteration's, beside training
+                futures[name] = pool.submit(lambda a: (futures["iteration"].exception(),
+                                                       compile_("evaluate", lower("evaluate", a)))[1], args)
+            else:
+                futures[name] = pool.submit(compile_, name, lower(name, args))
         compiled = {name: _Compiled(getattr(trainer, name),
                                     f if name == "evaluate" and not wait_for_evaluate else f.result())
                     for name, f in futures.items()}
