@@ -6,6 +6,8 @@ the host loop does NOT pack (see BENCHMARKS.md, "Host loop: what a call costs on
 
     python benchmarks/carry_packing.py            # tiny nets
     python benchmarks/carry_packing.py --paper    # N = 5 critics 3x512, actor 2x256
+    python benchmarks/carry_packing.py --paper --max-size 4096   # pack only the small float leaves (settings,
+                                                                  # alpha, normaliser): no large copies at all
 """
 import sys, time
 import jax, jax.numpy as jnp, numpy as np
@@ -14,6 +16,7 @@ from tqc_jax.config import TQCConfig
 from tqc_jax.host_loop import HostConfig, make_host_trainer, masked_stats_update
 from tqc_jax.tqc import make_tqc
 paper = "--paper" in sys.argv
+max_size = int(sys.argv[sys.argv.index("--max-size") + 1]) if "--max-size" in sys.argv else None
 hidden = dict(n_critics=5, critic_hidden=(512, 512, 512), actor_hidden=(256, 256)) if paper else dict(n_critics=2, critic_hidden=(32, 32), actor_hidden=(32, 32))
 agent = make_tqc(TQCConfig(**hidden), 3, 1)
 cfg = HostConfig(num_envs=1, batch_size=256, buffer_capacity=100_000, warmup_steps=0, learning_starts=0)
@@ -35,7 +38,7 @@ def body(carry, packed, random, learn):
     return (agent_state, buffer_state, stats, key), action
 
 leaves, treedef = jax.tree.flatten((st.agent, st.obs_stats))
-is_f32 = [x.dtype == jnp.float32 for x in leaves]
+is_f32 = [x.dtype == jnp.float32 and (max_size is None or x.size <= max_size) for x in leaves]  # the leaves packed
 shapes = [x.shape for x in leaves]; sizes = [int(np.prod(s)) for s in shapes]
 offs = np.cumsum([0] + [n for n, f in zip(sizes, is_f32) if f]).tolist()
 def pack(tree):

@@ -312,9 +312,9 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
     XLA releases the GIL while it compiles, so the three programs compile in parallel threads: the
     run starts after the slowest of them instead of after their sum, and the first evaluation does
     not stop training to compile. The state's shapes come from `jax.eval_shape`, nothing runs.
-    Tracing and lowering are Python and hold the GIL, so they run here one program at a time, the
-    iteration's first (the slowest compile, on the start's critical path), each program's compile
-    starting as soon as it is lowered rather than after all three are.
+    Tracing and lowering are Python and hold the GIL, so they run here one program at a time (init's,
+    short, then the iteration's, the slowest compile, on the start's critical path), each program's
+    compile starting as soon as it is lowered rather than after all three are.
 
     With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled, and `evaluate`
     is lowered and compiled in a background thread only after the iteration's compile has ended, so it
@@ -336,24 +336,28 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
         timings[f"{name}_compiled_s"] = time.perf_counter() - t0
         return out
 
-    state = jax.eval_shape(trainer.init, key)
     eval_key = jax.eval_shape(lambda k: jax.random.fold_in(k, 0), key)
-    jobs = dict(iteration=(state,), init=(key,), evaluate=(state.agent, state.obs_stats, eval_key))
-    pool = ThreadPoolExecutor(len(jobs), thread_name_prefix="compile")
+    pool = ThreadPoolExecutor(3, thread_name_prefix="compile")
     try:
         futures = {}
 
-        def lower(name: str, args: tuple) -> Any:
+        def lower(name: str, *args: Any) -> Any:
             lowered = getattr(trainer, name).lower(*args)
             timings[f"{name}_lowered_s"] = time.perf_counter() - t0
             return lowered
 
-        for name, args in jobs.items():  # lowered in turn (Python), compiled at once (XLA, no GIL)
-            if name == "evaluate" and not wait_for_evaluate:  # after the iteration's, beside training
-                futures[name] = pool.submit(lambda a: (futures["iteration"].exception(),
-                                                       compile_("evaluate", lower("evaluate", a)))[1], args)
-            else:
-                futures[name] = pool.submit(compile_, name, lower(name, args))
+        # lowered in turn (Python, the GIL), compiled at once (XLA, no GIL); init first, as its lowering is
+        # short and gives the state's shapes (no separate eval_shape trace), then the iteration
+        lowered_init = lower("init", key)
+        futures["init"] = pool.submit(compile_, "init", lowered_init)
+        state = lowered_init.out_info
+        futures["iteration"] = pool.submit(compile_, "iteration", lower("iteration", state))
+        eval_args = (state.agent, state.obs_stats, eval_key)
+        if wait_for_evaluate:
+            futures["evaluate"] = pool.submit(compile_, "evaluate", lower("evaluate", *eval_args))
+        else:  # after the iteration's compile, beside training
+            futures["evaluate"] = pool.submit(lambda: (futures["iteration"].exception(),
+                                                       compile_("evaluate", lower("evaluate", *eval_args)))[1])
         compiled = {name: _Compiled(getattr(trainer, name),
                                     f if name == "evaluate" and not wait_for_evaluate else f.result())
                     for name, f in futures.items()}

@@ -5,7 +5,8 @@
 #    until the iteration's compile has ended (tqc_jax.run now). When can training start on a GPU?
 # 2. carry_packing.py, tiny and paper networks: the host step with its 64-leaf carry against the same step
 #    with the float leaves packed into one vector. host_dispatch put about 0.6 ms of a 1.6 ms step on the
-#    leaves (H100, session 8); does the GPU update the packed vector in place, and what is left?
+#    leaves (H100, session 8); does the GPU update the packed vector in place, and what is left? Also with
+#    only the small leaves packed (--max-size 4096: settings, alpha, normaliser), which copies nothing large.
 # 3. humanoid:C for B seconds (90) twice: seed 0 cold, seed 1 from the compilation cache, evaluations every
 #    5 s, with the deferred evaluate compile. Against session 8's 68.4 s (cold) and 57.8 s (warm) to 3,600.
 source benchmarks/calls/device_setup.sh
@@ -17,7 +18,8 @@ done
 echo "compile order done at $SECONDS s"
 timeout 90 python benchmarks/carry_packing.py > $OUT/carry/tiny.txt 2>&1
 timeout 120 python benchmarks/carry_packing.py --paper > $OUT/carry/paper.txt 2>&1
-grep -v Warn $OUT/carry/tiny.txt | tail -6; grep -v Warn $OUT/carry/paper.txt | tail -6
+timeout 120 python benchmarks/carry_packing.py --paper --max-size 4096 > $OUT/carry/paper_small.txt 2>&1
+for f in tiny paper paper_small; do grep -v Warn $OUT/carry/$f.txt | tail -6; done
 echo "carry done at $SECONDS s"
 pack start_carry.tgz order carry
 python benchmarks/trainer_vs_brax.py ours --runs humanoid:C,humanoid:C:positional:1 --budget-s ${B:-90} \
