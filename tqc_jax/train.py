@@ -311,7 +311,7 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
 
     XLA releases the GIL while it compiles, so the three programs compile in parallel threads: the
     run starts after the slowest of them instead of after their sum, and the first evaluation does
-    not stop training to compile. The state's shapes come from `jax.eval_shape`, nothing runs.
+    not stop training to compile. The state's shapes come from init's lowering, nothing runs.
     Tracing and lowering are Python and hold the GIL, so they run here one program at a time (init's,
     short, then the iteration's, the slowest compile, on the start's critical path), each program's
     compile starting as soon as it is lowered rather than after all three are.
@@ -319,7 +319,8 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
     With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled, and `evaluate`
     is lowered and compiled in a background thread only after the iteration's compile has ended, so it
     does not slow the compiles training waits for (on a 2-core CPU, humanoid's training started at
-    43–45 s this way against 52–58 s with the three compiled at once; BENCHMARKS.md).
+    28–32 s this way, 43–45 s with the three compiled at once in this order, 52–58 s with each lowered
+    inside its own thread as before; BENCHMARKS.md).
     `ready(trainer.evaluate)` says when it can run without waiting; a caller that evaluates on a schedule
     postpones the evaluations due before then.
     `timings`, if given, receives `<name>_lowered_s` and `<name>_compiled_s` for each program: seconds
@@ -355,9 +356,12 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
         eval_args = (state.agent, state.obs_stats, eval_key)
         if wait_for_evaluate:
             futures["evaluate"] = pool.submit(compile_, "evaluate", lower("evaluate", *eval_args))
-        else:  # after the iteration's compile, beside training
-            futures["evaluate"] = pool.submit(lambda: (futures["iteration"].exception(),
-                                                       compile_("evaluate", lower("evaluate", *eval_args)))[1])
+        else:
+            def after_iteration() -> Any:  # evaluate's turn comes once the iteration has compiled, beside training
+                futures["iteration"].exception()  # waits; the iteration's own error is raised to the caller
+                return compile_("evaluate", lower("evaluate", *eval_args))
+
+            futures["evaluate"] = pool.submit(after_iteration)
         compiled = {name: _Compiled(getattr(trainer, name),
                                     f if name == "evaluate" and not wait_for_evaluate else f.result())
                     for name, f in futures.items()}
