@@ -11,7 +11,7 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          wall-clock budget. Every iteration is timed to its end (one scalar read per iteration),
          evaluation (128 envs, deterministic, always 1000 steps as Brax's evaluator) runs every
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
-         time (init, iteration and evaluate compiled at once as `tqc_jax.run` does; with
+         time (init, iteration and evaluate compiled in threads as `tqc_jax.run` does; with
          `--sequential-compile` one after the other: the iteration's, then eval's; training starts once
          init and the iteration are compiled and evaluate is lowered and compiled after them, beside
          training, the evaluations due meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
@@ -247,7 +247,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     eval_key = jax.random.key(10_000 + seed)
     eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
     compile_timings: dict = {}  # each program's lowered / compiled time from compile_concurrently's start
-    if concurrent_compile:  # as `tqc_jax.run` does: the three compile at once, training starts before evaluate's ends
+    if concurrent_compile:  # as `tqc_jax.run` does: init and the iteration at once, evaluate after them, beside training
         tc = time.perf_counter()
         compiled = compile_concurrently(trainer, jax.random.key(seed), wait_for_evaluate=not background_eval,
                                         timings=compile_timings)

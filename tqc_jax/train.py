@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -274,13 +276,9 @@ class _Compiled:
 
     def ready(self) -> bool:
         """False while the program is still compiling in the background (a call would wait for it)."""
-        from concurrent.futures import Future
-
         return not isinstance(self.compiled, Future) or self.compiled.done()
 
     def __call__(self, *args):
-        from concurrent.futures import Future
-
         if isinstance(self.compiled, Future):
             self.compiled = self.compiled.result()  # waits, and raises what the compile raised
         if self.compiled is not None:
@@ -326,9 +324,6 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
     `timings`, if given, receives `<name>_lowered_s` and `<name>_compiled_s` for each program: seconds
     from this call's start (evaluate's compiled time once it is done, when it compiles in the background).
     """
-    import time
-    from concurrent.futures import ThreadPoolExecutor
-
     t0 = time.perf_counter()
     timings = {} if timings is None else timings
 
