@@ -1,8 +1,9 @@
 """Start-up of compile_concurrently: the three programs lowered inside their threads at once (as before,
 `threads`) vs lowered in turn in the caller, the iteration first, each compiling as soon as it is lowered
-(`ordered`, train.compile_concurrently with wait_for_evaluate=True), and the same with evaluate lowered and
-compiled only after the iteration's compile has ended, beside training (`deferred`, wait_for_evaluate=False,
-what tqc_jax.run does). One fresh process per call, persistent cache off:
+(`ordered`, train.compile_concurrently with wait_for_evaluate=True), and the same with evaluate's compile
+started only after the iteration's has ended, beside training (`deferred`, wait_for_evaluate=False, what
+tqc_jax.run does; since session 9 evaluate is traced before training starts, before that after the
+iteration's compile, in the background). One fresh process per call, persistent cache off:
 
     python benchmarks/compile_order.py humanoid:C threads|ordered|deferred
 

@@ -13,8 +13,8 @@ starts from a cold process: wall-clock counts from the child's start of work, co
          `--eval-every-s` seconds and its time COUNTS in the wall-clock, as in Brax. Recorded: compile
          time (init, iteration and evaluate compiled in threads as `tqc_jax.run` does; with
          `--sequential-compile` one after the other: the iteration's, then eval's; training starts once
-         init and the iteration are compiled and evaluate is lowered and compiled after them, beside
-         training, the evaluations due meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
+         init and the iteration are compiled and evaluate, lowered while they compile, is compiled after
+         them, beside training, the evaluations due meanwhile waiting for it, unless `--wait-for-eval-compile`), env steps/s of
          the whole loop, the median time of the iteration without its updates (`trainer.collect`: env
          stepping, buffer write, normaliser; compiled and timed after the budget) and of a learning
          iteration, so env share = t_env_iteration / t_full_iteration.

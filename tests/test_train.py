@@ -128,6 +128,30 @@ def test_evaluate_can_go_on_compiling_while_training_starts():
     assert ready(trainer.evaluate)  # a plain jit function counts as ready
 
 
+def test_evaluate_is_traced_before_training_starts_and_only_compiled_beside_it():
+    """Tracing holds the GIL, so evaluate's lowering must not run beside training (it stalled the iteration
+    on a GPU): with wait_for_evaluate=False it is traced in the caller's thread before the call returns."""
+    import threading
+
+    _, trainer = scripted_trainer(learning_starts=20)
+    traced_in = []
+
+    def evaluate(agent_state, stats, key):
+        traced_in.append(threading.current_thread())
+        return trainer.evaluate(agent_state, stats, key)
+
+    timings = {}
+    compiled = compile_concurrently(trainer._replace(evaluate=jax.jit(evaluate)), jax.random.key(3),
+                                    wait_for_evaluate=False, timings=timings)
+    assert traced_in == [threading.current_thread()]  # traced once, here, before returning
+    state = compiled.init(jax.random.key(3))
+    key = jax.random.fold_in(jax.random.key(4), 7)
+    ev = compiled.evaluate(state.agent, state.obs_stats, key)
+    assert traced_in == [threading.current_thread()]  # the call ran the compiled program, no second trace
+    assert timings["evaluate_compiled_s"] >= timings["iteration_compiled_s"]  # compiled after the iteration
+    assert jax.tree.map(float, ev) == jax.tree.map(float, trainer.evaluate(state.agent, state.obs_stats, key))
+
+
 def test_a_program_compiling_in_the_background_is_not_ready_and_a_call_waits_for_it():
     from concurrent.futures import Future
 

@@ -314,11 +314,14 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
     short, then the iteration's, the slowest compile, on the start's critical path), each program's
     compile starting as soon as it is lowered rather than after all three are.
 
-    With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled, and `evaluate`
-    is lowered and compiled in a background thread only after the iteration's compile has ended, so it
-    does not slow the compiles training waits for (on a 2-core CPU, humanoid's training started at
-    28–32 s this way, 43–45 s with the three compiled at once in this order, 52–58 s with each lowered
-    inside its own thread as before; BENCHMARKS.md).
+    With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled. `evaluate` is
+    lowered here too, while those two compile, but its compile starts in a background thread only after
+    the iteration's has ended, so it does not slow the compiles training waits for (on a 2-core CPU,
+    humanoid's training started at 28–32 s with evaluate deferred, 43–45 s with the three compiled at
+    once, 52–58 s with each lowered inside its own thread as before). Its lowering is not deferred with
+    it: tracing holds the GIL and would stall training, while XLA's compile beside training does not
+    (H100, humanoid: iterations took 0.6 s each during the 3.3 s of evaluate's tracing, and 15.4 ms
+    during its compile against 15.2 ms alone; BENCHMARKS.md).
     `ready(trainer.evaluate)` says when it can run without waiting; a caller that evaluates on a schedule
     postpones the evaluations due before then.
     `timings`, if given, receives `<name>_lowered_s` and `<name>_compiled_s` for each program: seconds
@@ -348,13 +351,13 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
         futures["init"] = pool.submit(compile_, "init", lowered_init)
         state = lowered_init.out_info
         futures["iteration"] = pool.submit(compile_, "iteration", lower("iteration", state))
-        eval_args = (state.agent, state.obs_stats, eval_key)
+        lowered_eval = lower("evaluate", state.agent, state.obs_stats, eval_key)  # while those two compile
         if wait_for_evaluate:
-            futures["evaluate"] = pool.submit(compile_, "evaluate", lower("evaluate", *eval_args))
+            futures["evaluate"] = pool.submit(compile_, "evaluate", lowered_eval)
         else:
-            def after_iteration() -> Any:  # evaluate's turn comes once the iteration has compiled, beside training
+            def after_iteration() -> Any:  # evaluate's compile comes once the iteration's has ended, beside training
                 futures["iteration"].exception()  # waits; the iteration's own error is raised to the caller
-                return compile_("evaluate", lower("evaluate", *eval_args))
+                return compile_("evaluate", lowered_eval)
 
             futures["evaluate"] = pool.submit(after_iteration)
         compiled = {name: _Compiled(getattr(trainer, name),
