@@ -36,9 +36,11 @@ are a summary table.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -183,13 +185,43 @@ def child_brax(name: str, quick: bool, budget: float | None = None) -> dict:
 def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     parts = spec.split(":")
     if len(parts) < 2 or len(parts) > 4:
-        raise SystemExit(f"run spec {spec!r} is invalid: TASK:PRESET[:BACKEND[:SEED]]")
+        raise SystemExit(f"run spec {spec!r} is invalid: TASK:PRESET[/KEY=VALUE...][:BACKEND[:SEED]]")
     task, preset = parts[0], parts[1]
     backend = parts[2] if len(parts) > 2 and parts[2] else "positional"
     seed = int(parts[3]) if len(parts) > 3 else 0
-    if preset not in PRESETS:
-        raise SystemExit(f"preset {preset!r} is unknown: one of {sorted(PRESETS)}")
+    _preset_settings(preset)  # an unknown preset or setting fails here, before any run starts
     return task, preset, backend, seed
+
+
+def _preset_settings(preset: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(train kwargs, algo kwargs) of `NAME[/KEY=VALUE...]`: the named preset with settings replaced, each
+    KEY a TrainConfig or TQCConfig field, e.g. `C/num_envs=1024/updates_per_step=16/actor_lr=3e-4` (a tuning
+    sweep's variants without a new preset each; the result's `preset` keeps the whole string)."""
+    import dataclasses
+
+    from tqc_jax.config import TQCConfig
+    from tqc_jax.train import TrainConfig
+
+    name, *overrides = preset.split("/")
+    if name not in PRESETS:
+        raise SystemExit(f"preset {name!r} is unknown: one of {sorted(PRESETS)}")
+    train_kw, algo_kw = dict(PRESETS[name]["train"]), dict(PRESETS[name]["algo"])
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    algo_fields = {f.name for f in dataclasses.fields(TQCConfig)}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key or not text:
+            raise SystemExit(f"preset setting {item!r} in {preset!r} is invalid: write KEY=VALUE")
+        if key not in train_fields | algo_fields:
+            raise SystemExit(f"preset setting {key!r} in {preset!r} is unknown: a TrainConfig field "
+                             f"{sorted(train_fields)} or a TQCConfig field {sorted(algo_fields)}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise SystemExit(f"preset setting {key}={text!r} is invalid: the value must be a Python literal "
+                             "(a number, True/False, a tuple such as (256,256))")
+        (train_kw if key in train_fields else algo_kw)[key] = value
+    return train_kw, algo_kw
 
 
 # the training envs' reset of our runs: the configs' choice for these tasks (configs/env/*.yaml `reset`); the
@@ -206,9 +238,9 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET) -> tuple:
     from tqc_jax.train import TrainConfig, make_trainer
 
     task, preset_name, backend, seed = _parse_spec(spec)
-    preset = PRESETS[preset_name]
-    train_kw = dict(preset["train"], total_env_steps=10**9, buffer_capacity=1_000_000, seed=seed)
-    algo_kw = dict(preset["algo"], n_dropped_per_critic=D_PER_CRITIC.get(task, 2))
+    preset_train, preset_algo = _preset_settings(preset_name)
+    train_kw = dict(dict(total_env_steps=10**9, buffer_capacity=1_000_000), **preset_train, seed=seed)
+    algo_kw = dict(dict(n_dropped_per_critic=D_PER_CRITIC.get(task, 2)), **preset_algo)
     episode_length, eval_envs = 1000, EVAL_ENVS
     if quick:
         train_kw.update(num_envs=8, updates_per_step=2, batch_size=32, warmup_steps=64, learning_starts=64,
@@ -569,7 +601,7 @@ def main(argv: list[str]) -> None:
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1
-            name = spec.replace(":", "_") + (f"_{seen[spec]}" if seen[spec] > 1 else "")
+            name = re.sub(r"[^A-Za-z0-9_.-]+", "_", spec.replace(":", "_")) + (f"_{seen[spec]}" if seen[spec] > 1 else "")
             r = _run_child(["ours", spec, "--budget-s", str(a.budget_s), "--eval-every-s", str(a.eval_every_s),
                             "--name", name, *cache, *extra], a.out, name, timeout=a.budget_s + 150)
             results += [r] if r else []

@@ -278,6 +278,29 @@ def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
     assert cfg.algo.n_quantiles == 25 and cfg.algo.actor_hidden == [256, 256]
 
 
+def test_benchmark_preset_settings_replace_the_named_presets_fields_and_bad_ones_are_named():
+    """trainer_vs_brax's `PRESET/KEY=VALUE` variants, a tuning sweep's runs: each setting lands in the
+    config it names, the rest is the preset; an unknown key or a value that is no literal fails by name."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("trainer_vs_brax", REPO / "benchmarks" / "trainer_vs_brax.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    train_kw, algo_kw = bench._preset_settings("C/num_envs=1024/actor_lr=3e-4/critic_hidden=(512,512)")
+    base = bench.PRESETS["C"]
+    assert train_kw == dict(base["train"], num_envs=1024) and algo_kw == dict(base["algo"], actor_lr=3e-4,
+                                                                             critic_hidden=(512, 512))
+    assert bench.PRESETS["C"]["train"]["num_envs"] == 512  # the preset itself is untouched
+    assert bench._parse_spec("ant:C/updates_per_step=16:positional:3") == ("ant", "C/updates_per_step=16",
+                                                                           "positional", 3)
+    with pytest.raises(SystemExit, match=r"preset setting 'num_env' in 'C/num_env=8' is unknown"):
+        bench._parse_spec("ant:C/num_env=8")
+    with pytest.raises(SystemExit, match=r"actor_lr='fast' is invalid: the value must be a Python literal"):
+        bench._preset_settings("C/actor_lr=fast")
+    with pytest.raises(SystemExit, match=r"preset 'Z' is unknown"):
+        bench._preset_settings("Z/num_envs=8")
+
+
 def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
     """A checkpoint-only row comes first (no eval columns yet); the eval row after it adds them."""
     run_dir = run(tiny_cfg(tmp_path / "r", "total_env_steps=512", "checkpoint_every=256", "eval_every=512"))

@@ -1,0 +1,16 @@
+#!/bin/bash
+# One device call (run from the repo root; carry .whl), about 3 minutes: issue 4's >= 10x sb3-contrib goal.
+# Session 9 found that packing the host loop's carry does not speed up a step with an update, and that one
+# update in the host loop (16 per call at 16 envs: 1.3 ms each) costs the device over 3x one in the core's
+# own long scan (0.36 ms). host_update_cost.py times both per update at K = 1, 4, 16, 64 updates per call,
+# on the same nets and buffer: is the host step's program slower, or the call around it?
+# Then the same with command buffers off, to see how much of a small call is kernel launches.
+source benchmarks/calls/device_setup.sh
+mkdir -p $OUT/cost
+timeout 200 python benchmarks/host_update_cost.py --paper --seconds 1 --out $OUT/cost/paper.json > $OUT/cost/paper.txt 2>&1
+timeout 150 python benchmarks/host_update_cost.py --seconds 1 --out $OUT/cost/n2.json > $OUT/cost/n2.txt 2>&1
+XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout 150 python benchmarks/host_update_cost.py --paper --seconds 1 \
+  --ks 1,16 --out $OUT/cost/paper_nocb.json > $OUT/cost/paper_nocb.txt 2>&1
+for f in paper n2 paper_nocb; do echo "== $f"; grep -v Warn $OUT/cost/$f.txt | tail -7; done
+pack cost.tgz cost
+echo "end $SECONDS"
