@@ -1,6 +1,6 @@
 """Why does an update in the host loop cost the GPU more than one in the core's own benchmark? On one H100
 the core ran 2,769 paper-config updates/s (0.36 ms each) in one call scanning many updates, while the host
-loop at 16 envs, one call scanning 16 updates per vector step, ran 769/s (1.3 ms each). This times, per
+loop at 16 envs, one call scanning 16 updates per vector step, ran 1,039/s (0.96 ms each). This times, per
 update, for K updates in one call (K = 1, 4, 16, 64 by default), on the same nets, batch and buffer:
 
   core        update_throughput's call: sample (K, batch) + lax.scan(update_fn), unroll 1, agent state donated

@@ -1,8 +1,8 @@
 #!/bin/bash
 # One device call (run from the repo root; carry .whl), about 3 minutes: issue 4's >= 10x sb3-contrib goal.
 # Session 9 found that packing the host loop's carry does not speed up a step with an update, and that one
-# update in the host loop (16 per call at 16 envs: 1.3 ms each) costs the device over 3x one in the core's
-# own long scan (0.36 ms). host_update_cost.py times both per update at K = 1, 4, 16, 64 updates per call,
+# update in the host loop (16 per call at 16 envs: 0.96 ms each, H100 at 1fb2885) costs about 2.7x one in the
+# core's own long scan (0.36 ms, H100). host_update_cost.py times both per update at K = 1, 4, 16, 64 updates per call,
 # on the same nets and buffer: is the host step's program slower, or the call around it?
 # Then the same with command buffers off, to see how much of a small call is kernel launches.
 source benchmarks/calls/device_setup.sh
