@@ -316,12 +316,12 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
 
     With `wait_for_evaluate=False` this returns once `init` and `iteration` are compiled. `evaluate` is
     lowered here too, while those two compile, but its compile starts in a background thread only after
-    the iteration's has ended, so it does not slow the compiles training waits for (on a 2-core CPU,
-    humanoid's training started at 28–32 s with evaluate deferred, 43–45 s with the three compiled at
-    once, 52–58 s with each lowered inside its own thread as before). Its lowering is not deferred with
-    it: tracing holds the GIL and would stall training, while XLA's compile beside training does not
-    (H100, humanoid: iterations took 0.6 s each during the 3.3 s of evaluate's tracing, and 15.4 ms
-    during its compile against 15.2 ms alone; BENCHMARKS.md).
+    the iteration's has ended, so it does not slow the compiles training waits for (humanoid's training
+    started at 30–36 s on an H100, 44.7 s with each program lowered and compiled in its own thread at once;
+    35–38 s against 52–58 s on a 2-core CPU). Its lowering is not deferred with it: tracing holds the
+    GIL and stalls training, while XLA's compile beside training does not (H100, humanoid: iterations
+    took 0.6 s each during the 3.3 s of evaluate's tracing, and 15.4 ms during its compile against
+    15.2 ms alone; BENCHMARKS.md).
     `ready(trainer.evaluate)` says when it can run without waiting; a caller that evaluates on a schedule
     postpones the evaluations due before then.
     `timings`, if given, receives `<name>_lowered_s` and `<name>_compiled_s` for each program: seconds
