@@ -1,6 +1,7 @@
 # @package _global_
 # Brax ant, tuned: preset C of benchmarks/trainer_vs_brax.py, the best of the four presets tried (H200,
 # 2026-12-13, 3 seeds: 3000 reached at 62-64 s, 4040-4955 by 70 s; Brax SAC 86 s, Brax PPO 85 s; BENCHMARKS.md).
+# With the pool reset on one H100, best by 60 s: 4,926-5,870 over four seeds (warm cache; session 9).
 # N = 2 critics 2x256 (not the paper's 5 x 3x512); d = 2 per critic as the paper's ant.
 env:
   name: ant

@@ -1,8 +1,8 @@
 # @package _global_
 # Brax humanoid: ant's tuned loop (preset C of benchmarks/trainer_vs_brax.py), not searched for humanoid. On one
 # H200 (2026-12-13, seed 0, fresh resets) it reached 3,600 at 77 s from start and 7,933 at 542 s, with eval
-# returns that swing; on one H100 with the pool reset, 3,600 at 68 s (seed 0, cold) and 58 s (seed 1, warm
-# compilation cache) (BENCHMARKS.md). d = 2 as the paper's humanoid.
+# returns that swing. On one H100 with the pool reset: 3,600 at 68-79 s with a cold compile, and at 40.0, 47.7 and
+# 48.6 s (seeds 1, 3, 4) with a warm compilation cache (BENCHMARKS.md, session 9). d = 2 as the paper's humanoid.
 env:
   name: humanoid
   episode_length: 1000
