@@ -486,10 +486,14 @@ def _best_by(curve: list[dict], t: float) -> float | None:
     return max(vals) if vals else None
 
 
+# issue 3's time-to-return goals: (return, seconds from start)
+GOALS = {"ant": (6800, 60), "humanoid": (3600, 50)}
+
+
 def summary(results: list[dict]) -> str:
     lines = ["| run | task | env steps | wall s | first eval s | compile s | steps/s (loop) | env share | best ≤60 s | "
-             "best ≤120 s | best | t(≥90% of brax best) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "best ≤120 s | best | t(≥90% of brax best) | t(≥goal) s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     brax_best = {}
     for r in results:
         if r.get("impl", "").startswith("brax") and r["curve"]:
@@ -512,6 +516,8 @@ def summary(results: list[dict]) -> str:
             f(curve[0]["wall_s"] if curve else None, "{:.1f}"), f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
             f(r.get("env_share"), "{:.0%}"), f(_best_by(curve, 60)), f(_best_by(curve, 120)), f(best),
             f(hit, "{:.0f}"),
+            (f"{f(_first_time(curve, GOALS[r['task']][0]), '{:.1f}')} (goal {GOALS[r['task']][0]:,} by "
+             f"{GOALS[r['task']][1]} s)") if r["task"] in GOALS else "–",
         ]) + " |")
     probes = [r for r in results if r.get("impl") == "probe"]
     if probes:
