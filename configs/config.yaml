@@ -28,6 +28,7 @@ reward_scale: 1.0
 scan_unroll: 4
 # host loop only (gymnasium envs: env=gym env.id=..., env=bipedal_walker, ...); on-device envs refuse other values
 utd: 1.0                  # gradient updates per stored transition
+train_freq: 1             # vector steps between update calls, each doing all their updates (SB3's train_freq)
 batch_size_start: null    # TQC+: grow the batch from this size to batch_size ...
 batch_growth_updates: 0   # ... over this many updates ...
 batch_size_steps: 4       # ... in this many geometric sizes (one compiled update program each)

@@ -219,6 +219,50 @@ def test_presets_async_vectorization_and_clear_errors():
         envs.make("bipedal_walker", 2)
 
 
+def test_train_freq_runs_all_its_updates_in_one_call_every_n_vector_steps(tmp_path, monkeypatch):
+    """SB3's train_freq: with 2 envs, utd 1 and train_freq 4, calls of 8 updates, one whenever 8 more transitions
+    are owed (every 4 vector steps, later where reset steps store fewer), none in between: the schedule
+    re-derived from the stored counts, and utd x stored transitions in all."""
+    import tqc_jax.host_loop as host_loop
+
+    calls = []
+    real = host_loop.make_host_trainer
+
+    def spy(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+
+        def step(carry, packed, random, learn_now, batch_size):
+            calls.append((int(packed[:, -1].sum()), learn_now))  # (transitions stored by this step, learned)
+            return trainer.step(carry, packed, random, learn_now, batch_size)
+
+        spy.trainer = trainer._replace(step=step)
+        return spy.trainer
+
+    monkeypatch.setattr("tqc_jax.run.make_host_trainer", spy)
+    run_dir = run(_cfg(tmp_path, "tf", "train_freq=4", "total_env_steps=200", "warmup_steps=40",
+                       "learning_starts=40", "batch_size=16", "eval_every=200", "checkpoint_every=200"))
+    assert spy.trainer.cfg.updates_per_call == 8
+    expected, steps, credit = [], 0, 0.0
+    for n, _ in calls:  # the update credit by hand: learning from 40 stored transitions, 1 update owed per transition
+        steps += n
+        credit += n if steps >= 40 else 0
+        expected.append(steps >= 40 and credit >= 8)
+        credit -= 8 if expected[-1] else 0
+    assert [learn for _, learn in calls] == expected
+    learned = np.flatnonzero(expected)
+    assert len(learned) >= 15 and np.diff(learned).min() >= 4  # 2 envs store at most 2 a step: 4 steps a call
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert int(rows[-1]["updates"]) == 8 * len(learned)
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=["env=pendulum", "train_freq=4", f"run_dir={tmp_path / 'd'}"])
+    with pytest.raises(ValueError, match="train_freq=4 does not apply to on-device"):
+        run(cfg)
+    with pytest.raises(ValueError, match="train_freq=0 is invalid"):
+        host_loop.HostConfig(train_freq=0)
+
+
 def test_on_device_keys_are_refused_for_host_envs_and_back(tmp_path):
     with pytest.raises(ValueError, match="unroll_length=4 does not apply to gymnasium"):
         run(_cfg(tmp_path, "x", "unroll_length=4"))

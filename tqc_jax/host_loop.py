@@ -52,6 +52,7 @@ class HostConfig:
     total_env_steps: int = 100_000
     num_envs: int = 1
     utd: float = 1.0  # gradient updates per stored transition
+    train_freq: int = 1  # vector steps between update calls (SB3's train_freq); each call does them all at once
     batch_size: int = 256  # the final batch size
     batch_size_start: int | None = None  # TQC+: grow from this size (None: constant batch_size)
     batch_growth_updates: int = 0  # over this many updates
@@ -80,7 +81,7 @@ class HostConfig:
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
-                         ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1)):
+                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1)):
             _check_int(name, getattr(self, name), lo)
         for name in ("batch_size_start", "learning_starts"):
             value = getattr(self, name)
@@ -128,9 +129,12 @@ class HostConfig:
 
     @property
     def updates_per_call(self) -> int:
-        """Updates in one compiled call: ceil(utd × num_envs), so at most one call per vector step;
-        calls follow the update credit (utd × stored transitions), exact on average."""
-        return max(1, math.ceil(self.utd * self.num_envs - 1e-9))
+        """Updates in one compiled call: ceil(utd × num_envs × train_freq), so at most one call per vector
+        step (per `train_freq` vector steps); calls follow the update credit (utd × stored transitions), so
+        the updates are exact on average whatever the call size. `train_freq` > 1 is SB3's `train_freq` with
+        `gradient_steps` = utd × num_envs × train_freq (RL Zoo's BipedalWalker TQC: 64 and 64): fewer, longer
+        calls, each update drawn from the buffer as it stood when its call began."""
+        return max(1, math.ceil(self.utd * self.num_envs * self.train_freq - 1e-9))
 
     @property
     def batch_sizes(self) -> tuple[int, ...]:
@@ -426,7 +430,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     learning_starts = hc.learning_starts
     seeds = [hc.seed + s for s in range(lanes)]
     print(f"run_dir {run_dir}: host loop, {n} x {env.env_id}" + (f" in each of {lanes} lanes (seeds {seeds[0]}.."
-          f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call), "
+          f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call"
+          + (f", one call per {hc.train_freq} vector steps" if hc.train_freq > 1 else "") + "), "
           f"batch sizes {list(hc.batch_sizes)}"
           + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
