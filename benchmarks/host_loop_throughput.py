@@ -13,6 +13,7 @@ vector step). Each library runs in its own child process.
 
     python benchmarks/host_loop_throughput.py --out $OUT              # GPU machine, about 4 minutes
     python benchmarks/host_loop_throughput.py --only ours --lanes 5 --out $OUT   # + 5 vmapped seed lanes of 1 env
+    python benchmarks/host_loop_throughput.py --train-freq 16 --out $OUT   # every library updating 16 at a time
     python benchmarks/host_loop_throughput.py --quick --out /tmp/h    # CPU smoke test, numbers mean nothing
 """
 
@@ -32,7 +33,7 @@ CONFIGS = {
 }
 
 
-def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes: int = 1) -> dict:
+def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes: int = 1, train_freq: int = 1) -> dict:
     import csv
 
     from hydra import compose, initialize_config_dir
@@ -41,12 +42,14 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
 
     c = CONFIGS[cfg]
     total = warm + steps
+    run_name = (f"ours_{cfg}_{num_envs}" + (f"_lanes{lanes}" if lanes > 1 else "")
+                + (f"_tf{train_freq}" if train_freq > 1 else ""))
     overrides = ["env=gym", "env.id=Pendulum-v1", f"num_envs={num_envs}", "utd=1.0", f"total_env_steps={total}",
                  "warmup_steps=256", "learning_starts=256", "batch_size=256", f"eval_every={warm}",
                  f"checkpoint_every={10 * total}", "eval_envs=1", "normalize_obs=false", "progress=false",
                  f"algo.n_critics={c['n_critics']}", f"algo.critic_hidden={c['critic_hidden']}".replace(" ", ""),
-                 "algo.n_quantiles=25", "algo.n_dropped_per_critic=2", f"num_seeds={lanes}",
-                 f"run_dir={out / (f'ours_{cfg}_{num_envs}' + (f'_lanes{lanes}' if lanes > 1 else ''))}"]
+                 "algo.n_quantiles=25", "algo.n_dropped_per_critic=2", f"num_seeds={lanes}", f"train_freq={train_freq}",
+                 f"run_dir={out / run_name}"]
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
         run_dir = run(compose("config", overrides=overrides))
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
@@ -60,19 +63,20 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
     # the host loop's own split of its last logging span: host simulators / dispatch / wait for the action
     shares = {k: float(last[k]) for k in ("env_share", "dispatch_share", "wait_share") if last.get(k) not in (None, "")}
     # with lanes, env_steps and updates are each lane's: updates/s is per lane (the lanes' total is x lanes)
-    return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, lanes=lanes, updates_per_s=dupd / dt,
+    return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, lanes=lanes, train_freq=train_freq,
+                updates_per_s=dupd / dt,
                 env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals),
                 **shares)
 
 
-def child_peer(lib: str, cfg: str, warm: int, steps: int) -> dict:
+def child_peer(lib: str, cfg: str, warm: int, steps: int, train_freq: int = 1) -> dict:
     import gymnasium as gym
 
     c = CONFIGS[cfg]
     kwargs = dict(policy_kwargs=dict(n_critics=c["n_critics"], n_quantiles=25,
                                      net_arch=dict(pi=[256, 256], qf=c["critic_hidden"])),
-                  top_quantiles_to_drop_per_net=2, batch_size=256, learning_starts=256, train_freq=1,
-                  gradient_steps=1, buffer_size=100_000, seed=0, verbose=0)
+                  top_quantiles_to_drop_per_net=2, batch_size=256, learning_starts=256, train_freq=train_freq,
+                  gradient_steps=train_freq, buffer_size=100_000, seed=0, verbose=0)
     if lib == "sb3":
         import torch
         from sb3_contrib import TQC
@@ -96,7 +100,8 @@ def child_peer(lib: str, cfg: str, warm: int, steps: int) -> dict:
     dt = time.perf_counter() - t
     n1 = model._n_updates if hasattr(model, "_n_updates") else None
     updates = (n1 - n0) if n0 is not None and n1 is not None and n1 > n0 else steps
-    return dict(impl={"sb3": "sb3-contrib TQC", "sbx": "SBX TQC"}[lib], cfg=cfg, num_envs=1, updates_per_s=updates / dt,
+    return dict(impl={"sb3": "sb3-contrib TQC", "sbx": "SBX TQC"}[lib], cfg=cfg, num_envs=1, train_freq=train_freq,
+                updates_per_s=updates / dt,
                 env_steps_per_s=steps / dt, timed_env_steps=steps, timed_s=dt,
                 critics_built=(2 if lib == "sbx" else c["n_critics"]))
 
@@ -111,20 +116,24 @@ def main(argv: list[str]) -> None:
                    help="ours: a third run, 1 env in each of this many vmapped seed lanes (num_seeds; 0: none)")
     p.add_argument("--warm", type=int, default=1000)
     p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--train-freq", type=int, default=1,
+                   help="every library: updates in calls of this many every this many env steps (SB3's train_freq "
+                        "= gradient_steps; ours: train_freq); default 1, an update every step")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--_child", nargs=4, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    tf = f"_tf{a.train_freq}" if a.train_freq > 1 else ""  # result files of the default keep their names
     if a.quick:
         a.warm, a.steps = 400, 300
     if a._child:
         lib, cfg, n, lanes = a._child
-        result = (child_ours(cfg, int(n), a.warm, a.steps, a.out, int(lanes)) if lib == "ours"
-                  else child_peer(lib, cfg, a.warm, a.steps))
+        result = (child_ours(cfg, int(n), a.warm, a.steps, a.out, int(lanes), a.train_freq) if lib == "ours"
+                  else child_peer(lib, cfg, a.warm, a.steps, a.train_freq))
         import jax
 
         result.update(device=str(jax.devices()[0].device_kind), date=time.strftime("%Y-%m-%d"), warm=a.warm)
-        (a.out / f"host_{lib}_{cfg}_{n}_{lanes}.json").write_text(json.dumps(result, indent=1))
+        (a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}.json").write_text(json.dumps(result, indent=1))
         return
     jobs = []
     for lib in a.only.split(","):
@@ -137,19 +146,21 @@ def main(argv: list[str]) -> None:
     results = []
     for lib, cfg, n, lanes in jobs:
         cmd = [sys.executable, __file__, "--out", str(a.out), "--warm", str(a.warm), "--steps", str(a.steps),
-               "--_child", lib, cfg, str(n), str(lanes)] + (["--quick"] if a.quick else [])
+               "--train-freq", str(a.train_freq), "--_child", lib, cfg, str(n), str(lanes)]
+        cmd += ["--quick"] if a.quick else []
         rc = subprocess.run(cmd, cwd=ROOT).returncode
-        path = a.out / f"host_{lib}_{cfg}_{n}_{lanes}.json"
+        path = a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}.json"
         if path.exists():
             results.append(json.loads(path.read_text()))
         else:
             print(f"{lib} {cfg} {n}: failed (rc {rc})", flush=True)
-    lines = ["| impl | cfg | envs | lanes | updates/s (per lane) | env steps/s (per lane) | timed s | "
-             "host env / dispatch / wait |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| impl | cfg | envs | lanes | train_freq | updates/s (per lane) | env steps/s (per lane) | timed s | "
+             "host env / dispatch / wait |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         split = (" / ".join(f"{r[k]:.0%}" for k in ("env_share", "dispatch_share", "wait_share"))
                  if "wait_share" in r else "–")
-        lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r.get('lanes', 1)} | {r['updates_per_s']:,.0f} | "
+        lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r.get('lanes', 1)} | {r.get('train_freq', 1)} | "
+                     f"{r['updates_per_s']:,.0f} | "
                      f"{r['env_steps_per_s']:,.0f} | {r['timed_s']:.1f} | {split} |")
     by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results if r.get("lanes", 1) == 1}
     for cfg in a.configs.split(","):
