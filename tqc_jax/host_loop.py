@@ -296,38 +296,57 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
         return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
-    def make_step(batch_size: int | None) -> Callable:
-        """The step with `k` updates at `batch_size`, or (None) the step without updates. Whether a
-        step learns is known on the host, so it picks the program and the step holds no `lax.cond`:
-        where XLA does not put a conditional into a command buffer (CUDA graph), a GPU reads its
-        predicate back to the host mid-step and launches the branch kernel by kernel."""
+    def store(buffer_state, stats, key, packed):
+        """packed (n, row_size + 1): the rows and the keep-mask column, stored; the key split in here (an
+        eager split on the host would be extra device ops every step) into (next key, learn key, act key)."""
+        rows, mask = packed[:, :row_size], packed[:, row_size] > 0.5
+        buffer_state = buffer.add_rows(buffer_state, rows, mask)
+        stats = masked_stats_update(stats, rows[:, :obs_size], mask)
+        return buffer_state, stats, rows[:, -obs_size:], jax.random.split(key, 3)  # the new obs
+
+    def per_lane(fn: Callable, n_lane_args: int) -> Callable:
+        """fn(*lane_args, packed, random) over the lanes (vmapped; packed (S·n, row_size + 1), lane s's rows
+        s·n ... (s+1)·n − 1), the action back as (S·n, action_size); fn itself without lanes."""
+        if lanes == 1:
+            return fn
+
+        def over_lanes(*args):
+            *lane_args, packed, random = args
+            out = jax.vmap(fn, in_axes=(0,) * n_lane_args + (0, None))(
+                *lane_args, packed.reshape((lanes, -1, packed.shape[-1])), random)
+            return out[0], out[1].reshape((-1, out[1].shape[-1])), *out[2:]
+
+        return over_lanes
+
+    def make_step(batch_size: int) -> Callable:
+        """The step with `k` updates at `batch_size`. Whether a step learns is known on the host, so it
+        picks the program and the step holds no `lax.cond`: where XLA does not put a conditional into a
+        command buffer (CUDA graph), a GPU reads its predicate back to the host mid-step and launches the
+        branch kernel by kernel."""
 
         def step_one(carry, packed, random):
-            """carry (agent, buffer, stats, key); packed (n, row_size + 1): the rows and the keep-mask column.
-            The key is split in here: an eager split on the host would be extra device ops every step."""
+            """carry (agent, buffer, stats, key): all of it donated and updated."""
             agent_state, buffer_state, stats, key = carry
-            rows, mask = packed[:, :row_size], packed[:, row_size] > 0.5
-            buffer_state = buffer.add_rows(buffer_state, rows, mask)
-            stats = masked_stats_update(stats, rows[:, :obs_size], mask)
-            key, learn_key, act_key = jax.random.split(key, 3)
-            metrics = {}
-            if batch_size is not None:
-                agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
-            action = act_one(agent_state.actor_params, stats, rows[:, -obs_size:], act_key, random)  # the new obs
+            buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
+            agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
+            action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
             return (agent_state, buffer_state, stats, key), action, metrics
 
-        def step(carry, packed, random):
-            """With lanes: packed (S·n, row_size + 1), lane s's rows s·n ... (s+1)·n − 1; the action
-            comes back as (S·n, action_size) and the metrics with a lane axis."""
-            if lanes == 1:
-                return step_one(carry, packed, random)
-            carry, action, metrics = jax.vmap(step_one, in_axes=(0, 0, None))(
-                carry, packed.reshape((lanes, -1, packed.shape[-1])), random)
-            return carry, action.reshape((-1, action.shape[-1])), metrics
+        return jax.jit(per_lane(step_one, 1), donate_argnums=0)
 
-        return jax.jit(step, donate_argnums=0)
+    def store_one(small, actor_params, packed, random):
+        """The step without updates takes only what it reads: (buffer, stats, key), donated, and the actor's
+        parameters, not the critics, targets and optimiser states. Each argument leaf costs a call about
+        9 µs on an H100 (BENCHMARKS.md), so this step passes ~15 leaves instead of the carry's 64."""
+        buffer_state, stats, new_obs, (key, _, act_key) = store(*small, packed)  # the split as when learning
+        return (buffer_state, stats, key), act_one(actor_params, stats, new_obs, act_key, random)
 
-    store_and_act = make_step(None)
+    store_jit = jax.jit(per_lane(store_one, 2), donate_argnums=0)
+
+    def store_and_act(carry, packed, random):
+        agent_state, buffer_state, stats, key = carry
+        small, action = store_jit((buffer_state, stats, key), agent_state.actor_params, packed, random)
+        return (agent_state, *small), action, {}
 
     def step(carry, packed, random, learn_now, batch_size: int):
         if not learn_now:
@@ -339,7 +358,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(step_fns),
                        compiled_programs=lambda: {b: f._cache_size() for b, f in step_fns.items()},
-                       store_programs=store_and_act._cache_size, cfg=cfg, row_size=row_size)
+                       store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size)
 
 
 def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
