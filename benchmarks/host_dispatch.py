@@ -3,8 +3,9 @@ with the same carry: the per-call price of the carry's leaves (arguments and don
 
     python benchmarks/host_dispatch.py            # any machine; on a GPU it also shows the launch cost
 
-Rows: the step without updates (store + act), with one update, a trivial program with the same
-donated carry, and a trivial program with a one-leaf carry. "dispatch" is the time inside the call;
+Rows: the step without updates (store + act; since session 9 it passes only the buffer, normaliser, key
+and actor parameters, ~15 leaves, not the whole carry), with one update (the whole 64-72-leaf carry), a
+trivial program with the same donated carry, and a trivial program with a one-leaf carry. "dispatch" is the time inside the call;
 "per step" adds waiting for the action (the step's one device->host transfer).
 """
 
