@@ -26,13 +26,8 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from host_update_cost import ACT, OBS, host_step_setup, make_agent  # noqa: E402
 from update_throughput import filled_buffer, make_train_call  # noqa: E402
-
-from tqc_jax.config import TQCConfig  # noqa: E402
-from tqc_jax.host_loop import HostConfig, make_host_trainer  # noqa: E402
-from tqc_jax.tqc import make_tqc  # noqa: E402
-
-OBS, ACT = 3, 1  # Pendulum-v1
 
 
 def summarize(xplane: str, calls: int, top: int) -> list[str]:
@@ -82,15 +77,9 @@ def main() -> None:
     p.add_argument("--top", type=int, default=12)
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
-    nets = dict(n_critics=5, critic_hidden=(512, 512, 512)) if a.paper else dict(n_critics=2, critic_hidden=(256, 256))
-    agent = make_tqc(TQCConfig(actor_hidden=(256, 256), **nets), OBS, ACT)
+    agent = make_agent(a.paper)
     print(f"{jax.devices()[0].device_kind}; {'paper' if a.paper else 'N=2 2x256'} nets, batch 256")
-    trainer = make_host_trainer(OBS, ACT, agent, HostConfig(num_envs=1, batch_size=256, buffer_capacity=100_000,
-                                                            warmup_steps=0, learning_starts=0))
-    st = trainer.init(jax.random.key(0))
-    carry = (st.agent, filled_buffer(100_000, OBS, ACT, 0), st.obs_stats, st.key)
-    packed = np.zeros((1, trainer.row_size + 1), np.float32)
-    packed[:, -1] = 1.0
+    trainer, carry, packed = host_step_setup(agent, 1, 256, filled_buffer(100_000, OBS, ACT, 0))
 
     def step(learn):
         def fn(c):

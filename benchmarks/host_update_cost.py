@@ -51,6 +51,25 @@ def timed(call, carry, seconds: float) -> tuple[float, object]:
     return (time.perf_counter() - t0) / n, carry
 
 
+def make_agent(paper: bool):
+    """Actor 2x256, M = 25; critics N = 5 3x512 (the paper's) or N = 2 2x256."""
+    nets = dict(n_critics=5, critic_hidden=(512, 512, 512)) if paper else dict(n_critics=2, critic_hidden=(256, 256))
+    return make_tqc(TQCConfig(actor_hidden=(256, 256), **nets), OBS, ACT)
+
+
+def host_step_setup(agent, num_envs: int, batch: int, buf) -> tuple:
+    """(trainer, carry, packed): the host loop at `num_envs` envs and UTD 1 (num_envs updates per learning
+    call) on the filled buffer `buf`, so every sample is real rows, and one vector step's rows, all kept."""
+    cfg = HostConfig(num_envs=num_envs, utd=1.0, batch_size=batch, buffer_capacity=buf.capacity, warmup_steps=0,
+                     learning_starts=0)
+    trainer = make_host_trainer(OBS, ACT, agent, cfg)
+    assert cfg.updates_per_call == num_envs
+    st = trainer.init(jax.random.key(0))
+    packed = np.zeros((num_envs, trainer.row_size + 1), np.float32)
+    packed[:, -1] = 1.0
+    return trainer, (st.agent, buf, st.obs_stats, st.key), packed
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--paper", action="store_true", help="N = 5 critics 3x512 (default: N = 2 critics 2x256)")
@@ -59,8 +78,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=2.0)
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args()
-    nets = dict(n_critics=5, critic_hidden=(512, 512, 512)) if a.paper else dict(n_critics=2, critic_hidden=(256, 256))
-    agent = make_tqc(TQCConfig(actor_hidden=(256, 256), **nets), OBS, ACT)
+    agent = make_agent(a.paper)
     capacity = 100_000
     rows_ = []
     print(f"{jax.devices()[0].device_kind}; {'paper' if a.paper else 'N=2 2x256'} nets, batch {a.batch}\n")
@@ -77,14 +95,7 @@ def main() -> None:
                 dt, state = timed(lambda s: call(s, buf, next(keys))[0], state, a.seconds)
                 times.append(dt)
             row[name] = float(np.median(times)) / k
-        cfg = HostConfig(num_envs=k, utd=1.0, batch_size=a.batch, buffer_capacity=capacity, warmup_steps=0,
-                         learning_starts=0)
-        trainer = make_host_trainer(OBS, ACT, agent, cfg)
-        assert cfg.updates_per_call == k
-        st = trainer.init(jax.random.key(0))
-        carry = (st.agent, buf, st.obs_stats, st.key)  # the same filled buffer: every sample is real rows
-        packed = np.zeros((k, trainer.row_size + 1), np.float32)
-        packed[:, -1] = 1.0
+        trainer, carry, packed = host_step_setup(agent, k, a.batch, buf)  # the same filled buffer
 
         def host(c):
             return trainer.step(c, packed, False, True, a.batch)[0]
