@@ -1,14 +1,14 @@
 #!/bin/bash
 # One device call (run from the repo root; carry .whl), about 8.5 minutes: issue 3's ant >= 6,800 within 60 s.
 # Session 9: preset C's best by 60 s was 4,926-5,870 over four seeds (warm cache), 6,217 at 63 s.
-# Variants of C (learning rates 1e-3; 16 updates per step; 1,024 envs; batch 1,024 x 64 updates; LayerNorm
+# Variants of C (learning rates 1e-3; gamma 0.997, Brax SAC's ant discount; 1,024 envs with 16 updates per step; batch 1,024 x 64 updates; LayerNorm
 # critics, as FastSAC's) through trainer_vs_brax's PRESET/KEY=VALUE settings, seed 1 each (its C run: 5,437 by 60 s),
 # 62 s each, evaluations every 5 s. The first run fills the compilation cache for C's programs; the learning
-# rates are traced settings, so their variant reads the same programs; the shape changes compile their own.
+# rates and gamma are traced settings, so their variants read the same programs; the shape changes compile their own.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 B=${B:-62}
-RUNS=${RUNS:-"ant:C:positional:1,ant:C/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-3:positional:1,ant:C/updates_per_step=16:positional:1,ant:C/num_envs=1024/updates_per_step=16:positional:1,ant:C/batch_size=1024/updates_per_step=64:positional:1,ant:C/critic_layer_norm=True:positional:1"}
+RUNS=${RUNS:-"ant:C:positional:1,ant:C/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-3:positional:1,ant:C/gamma=0.997:positional:1,ant:C/num_envs=1024/updates_per_step=16:positional:1,ant:C/batch_size=1024/updates_per_step=64:positional:1,ant:C/critic_layer_norm=True:positional:1"}
 for spec in ${RUNS//,/ }; do  # one at a time, so a call that runs long still returns the runs it finished
   if [ $SECONDS -gt ${STOP_AFTER:-470} ]; then echo "skipped $spec: $SECONDS s gone"; continue; fi
   python benchmarks/trainer_vs_brax.py ours --runs "$spec" --budget-s $B --eval-every-s 5 \
