@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 BRAX_ENVS = (
     "ant", "halfcheetah", "hopper", "humanoid", "humanoidstandup", "inverted_pendulum",
@@ -38,8 +38,50 @@ def _patch_brax_fluid() -> None:
         fluid.jp = _ClipCompat()
 
 
+def host_device():
+    """The CPU device to build Brax envs on, or None where the default device is a CPU already or no CPU
+    backend is enabled (JAX_PLATFORMS without cpu)."""
+    import jax
+
+    if jax.default_backend() == "cpu":
+        return None
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
+def _to_default(x: Any) -> Any:
+    """A jax array moved to the default device, uncommitted, as if it had been made there; anything else as is."""
+    import jax
+    import numpy as np
+
+    if not isinstance(x, jax.Array):
+        return x
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        return jax.random.wrap_key_data(jax.device_put(np.asarray(jax.random.key_data(x))), impl=jax.random.key_impl(x))
+    return jax.device_put(np.asarray(x))
+
+
+def build_on(host, build: Callable[[], Any]) -> Any:
+    """`build()` with its eager ops on the device `host`, then every array the built env holds in its attributes
+    moved to the default device. Building a Brax env compiles its small eager ops one by one (ant: 61 of them,
+    2.0 s of `envs.make`'s 2.2 s on a 2-core CPU); on an accelerator each becomes a device program of its own,
+    which on the CPU compiles in a few ms. (What that saves on a GPU is not measured yet.) The env is the same
+    either way: its arrays end on the default device, uncommitted, and jitted programs see the same constants."""
+    import jax
+
+    with jax.default_device(host):
+        env = build()
+    for attr, value in list(vars(env).items()):
+        if any(isinstance(leaf, jax.Array) for leaf in jax.tree.leaves(value)):
+            setattr(env, attr, jax.tree.map(_to_default, value))
+    return env
+
+
 def make_brax(name: str, backend: str | None = None, **kwargs: Any):
-    """One (unbatched) Brax env; `backend` None keeps Brax's default for that env."""
+    """One (unbatched) Brax env; `backend` None keeps Brax's default for that env. On an accelerator it is
+    built on the CPU and its arrays moved over (`build_on`)."""
     if backend is not None and backend not in BRAX_BACKENDS:
         raise ValueError(f"env.backend={backend!r} is invalid: must be one of {BRAX_BACKENDS}")
     try:
@@ -54,4 +96,7 @@ def make_brax(name: str, backend: str | None = None, **kwargs: Any):
         _patch_brax_fluid()
     if backend is not None:
         kwargs["backend"] = backend
-    return brax_envs.get_environment(name, **kwargs)
+    host = host_device()
+    if host is None:
+        return brax_envs.get_environment(name, **kwargs)
+    return build_on(host, lambda: brax_envs.get_environment(name, **kwargs))

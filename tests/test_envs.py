@@ -205,3 +205,119 @@ def test_fresh_reset_compiles_the_envs_reset_into_the_step():
 def test_unknown_reset_mode_is_refused():
     with pytest.raises(ValueError, match=r"env.reset='cached' is invalid: must be one of \('fresh', 'pool'\)"):
         AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), 3), 2), reset="cached")
+
+
+_BUILD_ON_HOST = r'''
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, jax.numpy as jnp, numpy as np
+host, accel = jax.devices()[:2]
+jax.config.update("jax_default_device", accel)  # the second CPU device plays the accelerator
+import envs
+from envs import brax_envs
+
+def on(x):
+    return {d.id for d in x.devices()}
+
+def arrays(tree):
+    return [x for x in jax.tree.leaves(tree) if isinstance(x, jax.Array)]
+
+from brax import envs as brax_registry
+seen = []
+_get = brax_registry.get_environment
+def recording_get(*args, **kwargs):  # where the build's eager ops run
+    seen.append(jax.config.jax_default_device)
+    return _get(*args, **kwargs)
+brax_registry.get_environment = recording_get
+
+def run(where):
+    brax_envs.host_device = lambda: where  # None: built where it runs, as on a CPU
+    env = envs.make("hopper", 3, episode_length=4, backend="positional")
+    assert seen.pop() == (where or accel) and jax.config.jax_default_device == accel
+    raw = env
+    while hasattr(raw, "env"):
+        raw = raw.env
+    if where is not None:  # (built in place, Brax commits most arrays to jax.devices()[0]: here the host)
+        assert arrays(raw.sys) and all(on(x) == {accel.id} and not x.committed for x in arrays(raw.sys))
+        assert on(raw.sys.link.inertia.mass * 2.0) == {accel.id}  # an eager op runs there
+        assert on(jax.jit(lambda: raw.sys.link.inertia.mass * 2.0)()) == {accel.id}  # a program closing over it too
+    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(raw.sys)[0]]
+    return paths, [np.asarray(x) for x in arrays(raw.sys)], env.observation_size
+
+direct, on_host = run(None), run(host)
+assert direct[0] == on_host[0] and direct[2] == on_host[2]  # the same System, the same values
+assert len(direct[1]) == len(on_host[1]) > 50 and all(np.array_equal(a, b) for a, b in zip(direct[1], on_host[1]))
+print("ok")
+'''
+
+
+def test_a_brax_env_built_on_the_host_is_the_same_env_on_the_default_device():
+    """On an accelerator a Brax env is built on the CPU (its ~60 eager ops compile there in ms, not as GPU
+    kernels) and its arrays moved over. Two CPU devices stand in for host and accelerator: the moved env's
+    arrays are on the default device, uncommitted, and hold the same values as those of the env built in
+    place; eager ops and programs on them run there."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    proc = subprocess.run([sys.executable, "-c", _BUILD_ON_HOST], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_a_brax_env_is_built_in_place_on_a_cpu():
+    from envs import brax_envs
+
+    assert jax.default_backend() != "cpu" or brax_envs.host_device() is None
+
+
+_EVERY_ENV_ON_HOST = r'''
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax
+host, accel = jax.devices()[:2]
+jax.config.update("jax_default_device", accel)
+from envs import brax_envs
+brax_envs.host_device = lambda: host
+
+def left_behind(obj, path="env", depth=0, seen=None, out=None):
+    """Paths of jax arrays reachable from obj (attributes, containers, pytree leaves) that are not on accel."""
+    seen, out = (set(), []) if seen is None else (seen, out)
+    if id(obj) in seen or depth > 4:
+        return out
+    seen.add(id(obj))
+    if isinstance(obj, jax.Array):
+        if {d.id for d in obj.devices()} != {accel.id}:
+            out.append(path)
+        return out
+    items = (enumerate(obj) if isinstance(obj, (list, tuple)) else obj.items() if isinstance(obj, dict)
+             else vars(obj).items() if hasattr(obj, "__dict__") and not isinstance(obj, type) else ())
+    for k, x in items:
+        left_behind(x, f"{path}.{k}", depth + 1, seen, out)
+    if hasattr(obj, "__dataclass_fields__"):
+        for i, leaf in enumerate(jax.tree.leaves(obj)):
+            left_behind(leaf, f"{path}.<leaf {i}>", depth + 1, seen, out)
+    return out
+
+bad = {}
+for name in brax_envs.BRAX_ENVS:
+    for backend in [brax_envs.ONLY_BACKEND.get(name)] if name in brax_envs.ONLY_BACKEND else brax_envs.BRAX_BACKENDS:
+        paths = left_behind(brax_envs.make_brax(name, backend))
+        if paths:
+            bad[(name, backend)] = paths[:5]
+assert not bad, bad
+print("ok")
+'''
+
+
+@pytest.mark.slow
+def test_every_brax_env_built_on_the_host_leaves_no_array_behind():
+    """Every Brax env and backend, built on a stand-in host device: no jax array reachable from the env
+    (attributes, containers, pytree leaves, 4 levels deep) stays off the default device."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    proc = subprocess.run([sys.executable, "-c", _EVERY_ENV_ON_HOST], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
