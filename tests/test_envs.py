@@ -207,12 +207,29 @@ def test_unknown_reset_mode_is_refused():
         AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), 3), 2), reset="cached")
 
 
-_BUILD_ON_HOST = r'''
+_TWO_DEVICES = r'''
 import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-import jax, jax.numpy as jnp, numpy as np
+import jax
 host, accel = jax.devices()[:2]
 jax.config.update("jax_default_device", accel)  # the second CPU device plays the accelerator
+'''
+
+
+def _run_on_two_devices(script: str, timeout: int) -> None:
+    """`script` in a fresh process whose two CPU devices stand in for a host (`host`) and an accelerator
+    (`accel`, the default device); it must print "ok"."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES + script], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+
+
+_BUILD_ON_HOST = r'''
+import numpy as np
 import envs
 from envs import brax_envs
 
@@ -256,13 +273,7 @@ def test_a_brax_env_built_on_the_host_is_the_same_env_on_the_default_device():
     kernels) and its arrays moved over. Two CPU devices stand in for host and accelerator: the moved env's
     arrays are on the default device, uncommitted, and hold the same values as those of the env built in
     place; eager ops and programs on them run there."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    proc = subprocess.run([sys.executable, "-c", _BUILD_ON_HOST], cwd=Path(__file__).resolve().parents[1],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+    _run_on_two_devices(_BUILD_ON_HOST, timeout=600)
 
 
 def test_a_brax_env_is_built_in_place_on_a_cpu():
@@ -272,11 +283,6 @@ def test_a_brax_env_is_built_in_place_on_a_cpu():
 
 
 _EVERY_ENV_ON_HOST = r'''
-import os
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-import jax
-host, accel = jax.devices()[:2]
-jax.config.update("jax_default_device", accel)
 from envs import brax_envs
 brax_envs.host_device = lambda: host
 
@@ -314,10 +320,4 @@ print("ok")
 def test_every_brax_env_built_on_the_host_leaves_no_array_behind():
     """Every Brax env and backend, built on a stand-in host device: no jax array reachable from the env
     (attributes, containers, pytree leaves, 4 levels deep) stays off the default device."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    proc = subprocess.run([sys.executable, "-c", _EVERY_ENV_ON_HOST], cwd=Path(__file__).resolve().parents[1],
-                          capture_output=True, text=True, timeout=1200)
-    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+    _run_on_two_devices(_EVERY_ENV_ON_HOST, timeout=1200)
