@@ -444,3 +444,60 @@ def test_a_stop_rule_waits_for_every_lane(tmp_path):
     # an episode of L steps takes L + 1 vector steps (the next-step reset): lane 1's 12 take 60, in
     # which lane 0 ends 15 of its own (a stop at the first lane to get there would give 12 and 9)
     assert len(lengths[5]) == 12 and len(lengths[4]) == 15
+
+
+def test_stacked_metrics_read_back_each_metric_with_its_shape_and_lanes():
+    """stack_metrics / StackedMetrics: every metric back under its name with its own shape and values, with
+    and without a leading lane axis (the vmapped step's), from ONE array; unknown names raise KeyError."""
+    import jax
+    import jax.numpy as jnp
+
+    from tqc_jax.host_loop import StackedMetrics, stack_metrics
+
+    ref = {"loss": np.float32(1.5), "per_critic": np.array([2.0, 3.0], np.float32), "count": np.int32(7),
+           "alpha": np.float32(-0.25)}
+    layout, values = stack_metrics({k: jnp.asarray(v) for k, v in ref.items()})
+    got = StackedMetrics(layout, values)
+    assert values.shape == (5,) and list(got) == sorted(ref) and len(got) == 4
+    for k, v in ref.items():
+        assert got[k].shape == np.shape(v)
+        np.testing.assert_array_equal(got[k], np.asarray(v, np.float32))
+    with pytest.raises(KeyError):
+        got["entropy"]
+    lanes = {k: np.stack([np.asarray(v, np.float32), np.asarray(v, np.float32) * 10 + 1]) for k, v in ref.items()}
+    stacked = jax.vmap(lambda m: stack_metrics(m)[1])({k: jnp.asarray(v) for k, v in lanes.items()})
+    got = StackedMetrics(layout, stacked)
+    for k, v in lanes.items():
+        assert got[k].shape == v.shape
+        np.testing.assert_array_equal(got[k], v)
+
+
+def test_a_learning_step_returns_its_metrics_as_one_array():
+    """The learning step's results are the carry, the action and ONE metrics array (each result costs the
+    call on the host), read back as the update's own metrics: its names and shapes, finite values."""
+    import jax
+
+    from tqc_jax.config import TQCConfig
+    from tqc_jax.host_loop import HostConfig, StackedMetrics, initial_key, make_host_trainer
+    from tqc_jax.tqc import make_tqc
+
+    small = dict(n_critics=2, n_quantiles=5, n_dropped_per_critic=1, critic_hidden=(16,), actor_hidden=(16,))
+    cfg = HostConfig(batch_size=8, buffer_capacity=64, warmup_steps=0, learning_starts=0, scan_unroll=1)
+    agent = make_tqc(TQCConfig(**small), 3, 1)
+    trainer = make_host_trainer(3, 1, agent, cfg)
+    st = trainer.init(initial_key(cfg))
+    carry = (st.agent, st.buffer, st.obs_stats, st.key)
+    rows = np.random.default_rng(0).normal(size=(1, trainer.row_size + 1)).astype(np.float32)
+    rows[:, -1] = 1.0
+    for _ in range(8):
+        carry, _, _ = trainer.step(carry, rows, False, False, 8)
+    n_carry = len(jax.tree.leaves(carry))
+    out = trainer.step(carry, rows, False, True, 8)  # the carry is donated: only `out` is read from here on
+    assert len(jax.tree.leaves(out)) == n_carry + 2
+    metrics = out[2]
+    assert isinstance(metrics, StackedMetrics)
+    batch = buffer.sample(out[0][1], jax.random.key(0), (8,))
+    _, want = jax.eval_shape(agent.update_fn, out[0][0], batch)
+    assert sorted(metrics) == sorted(want)
+    for k, v in want.items():
+        assert metrics[k].shape == v.shape and np.all(np.isfinite(metrics[k])), k

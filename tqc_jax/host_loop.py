@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -200,7 +201,9 @@ class HostTrainer(NamedTuple):
     init: Callable[[jax.Array], HostState]
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
     first_action: Callable  # jitted (actor_params, stats, obs, key, random) -> action in [-1, 1]
-    step: Callable  # (carry (agent, buffer, stats, key), packed, random, learn, batch_size) -> (carry, action, metrics)
+    # (carry (agent, buffer, stats, key), packed, random, learn, batch_size) -> (carry, action, metrics): the
+    # metrics a mapping name -> value (a learning step's as StackedMetrics, {} for a step that only stores)
+    step: Callable
     # compiled: one program per batch size that learns, one that only stores and acts (before learning)
     compiled_batch_sizes: Callable[[], list[int]]
     compiled_programs: Callable[[], dict[int, int]]  # batch size -> programs compiled for it (1 each)
@@ -209,6 +212,42 @@ class HostTrainer(NamedTuple):
     store_programs: Callable[[], int] = lambda: 0  # programs compiled for the step without updates (1)
     evaluate: Callable | None = None  # (agent_state, stats, key) -> dict, set where the eval env is built
     eval_env: Any = None
+
+
+class StackedMetrics(Mapping):
+    """A learning step's metrics as ONE device array (..., total size), each metric flattened into its slice
+    of the last axis: one result of the call instead of one per metric. Each result costs the call on the
+    host (a buffer and an array object each; 24 µs of a 209 µs toy call for 9 metrics on the 2-core CPU,
+    BENCHMARKS.md), and the host reads the metrics only at logging points. Read as a mapping name -> NumPy
+    value of the metric's own shape (with lanes, a leading lane axis); the first read copies the whole
+    array to the host once."""
+
+    def __init__(self, layout: tuple[tuple[str, tuple[int, ...]], ...], values: jax.Array):
+        self.layout, self.values, self._host = layout, values, None
+        self._slices, start = {}, 0
+        for name, shape in layout:
+            size = math.prod(shape)
+            self._slices[name] = (start, start + size, shape)
+            start += size
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if self._host is None:
+            self._host = np.asarray(self.values)
+        start, stop, shape = self._slices[name]  # KeyError for an unknown name, as a dict
+        return self._host[..., start:stop].reshape(self._host.shape[:-1] + shape)
+
+    def __iter__(self):
+        return iter(self._slices)
+
+    def __len__(self) -> int:
+        return len(self._slices)
+
+
+def stack_metrics(metrics: dict) -> tuple[tuple[tuple[str, tuple[int, ...]], ...], jax.Array]:
+    """(layout, values) of `StackedMetrics`: the metrics in sorted name order, each flattened, as float32."""
+    layout = tuple((name, tuple(jnp.shape(metrics[name]))) for name in sorted(metrics))
+    values = jnp.concatenate([jnp.ravel(jnp.asarray(metrics[name], jnp.float32)) for name, _ in layout])
+    return layout, values
 
 
 def masked_stats_update(stats: RunningStats, x: jax.Array, mask: jax.Array) -> RunningStats:
@@ -288,6 +327,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 
     k = cfg.updates_per_call
     step_fns: dict[int, Callable] = {}
+    metric_layout: list = []  # StackedMetrics' layout of the update's metrics: set when a learning step is traced
 
     def learn(agent_state, buffer_state, stats, key, batch_size: int):
         batches = buffer.sample(buffer_state, key, (k, batch_size))
@@ -330,7 +370,9 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
             agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
             action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
-            return (agent_state, buffer_state, stats, key), action, metrics
+            layout, stacked = stack_metrics(metrics)
+            metric_layout[:] = [layout]
+            return (agent_state, buffer_state, stats, key), action, stacked
 
         return jax.jit(per_lane(step_one, 1), donate_argnums=0)
 
@@ -353,7 +395,8 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             return store_and_act(carry, packed, random)
         if batch_size not in step_fns:
             step_fns[batch_size] = make_step(batch_size)
-        return step_fns[batch_size](carry, packed, random)
+        carry, action, stacked = step_fns[batch_size](carry, packed, random)
+        return carry, action, StackedMetrics(metric_layout[0], stacked)
 
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(step_fns),
