@@ -501,3 +501,31 @@ def test_a_learning_step_returns_its_metrics_as_one_array():
     assert sorted(metrics) == sorted(want)
     for k, v in want.items():
         assert metrics[k].shape == v.shape and np.all(np.isfinite(metrics[k])), k
+
+
+def test_the_random_flag_costs_the_step_no_transfer_and_no_program_of_its_own():
+    """A Python (or NumPy) bool `random` is passed as one of two arrays already on the device: with the rows
+    already there too, a step makes no host-to-device transfer at all (JAX's transfer guard would raise on
+    the bool's), and whether the flag comes as a bool, a NumPy bool or a JAX array, each step keeps ONE
+    compiled program."""
+    import jax
+    import jax.numpy as jnp
+
+    from tqc_jax.config import TQCConfig
+    from tqc_jax.host_loop import HostConfig, initial_key, make_host_trainer
+    from tqc_jax.tqc import make_tqc
+
+    small = dict(n_critics=2, n_quantiles=5, n_dropped_per_critic=1, critic_hidden=(16,), actor_hidden=(16,))
+    cfg = HostConfig(batch_size=4, buffer_capacity=64, warmup_steps=0, learning_starts=0, scan_unroll=1)
+    trainer = make_host_trainer(3, 1, make_tqc(TQCConfig(**small), 3, 1), cfg)
+    st = trainer.init(initial_key(cfg))
+    carry = (st.agent, st.buffer, st.obs_stats, st.key)
+    rows = np.zeros((1, trainer.row_size + 1), np.float32)
+    rows[:, -1] = 1.0
+    rows = jnp.asarray(rows)
+    for learn in (False, True):
+        for flag in (True, False, np.bool_(True), jnp.asarray(False)):
+            with jax.transfer_guard_host_to_device("disallow"):
+                carry, action, _ = trainer.step(carry, rows, flag, learn, 4)
+            assert np.all(np.abs(np.asarray(action)) <= 1.0)
+    assert trainer.store_programs() == 1 and trainer.compiled_programs() == {4: 1}

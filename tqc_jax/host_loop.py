@@ -390,7 +390,13 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         small, action = store_jit((buffer_state, stats, key), agent_state.actor_params, packed, random)
         return (agent_state, *small), action, {}
 
+    # `random` as one of two arrays already on the device: a Python bool argument is put on the device anew
+    # by every call, a host-to-device transfer of its own beside the step's one (`packed`)
+    flags = (jnp.asarray(False), jnp.asarray(True))
+
     def step(carry, packed, random, learn_now, batch_size: int):
+        if isinstance(random, (bool, np.bool_)):
+            random = flags[bool(random)]
         if not learn_now:
             return store_and_act(carry, packed, random)
         if batch_size not in step_fns:
