@@ -15,7 +15,8 @@ compiles faster but runs slower shows.
     python benchmarks/compile_time.py --spec pendulum:C --variants default,autotune0 --quick --out /tmp/ct   # CPU smoke
 
 Variants (VARIANTS): default = no flags; autotune0 = --xla_gpu_autotune_level=0 (no GEMM/fusion
-autotuning); nocmdbuf = --xla_gpu_enable_command_buffer= (no CUDA graphs); par16 =
+autotuning); autotune1 = level 1 (the same search without its buffer initialisation and checks);
+nocmdbuf = --xla_gpu_enable_command_buffer= (no CUDA graphs); par16 =
 --xla_gpu_force_compilation_parallelism=16. A flag this XLA does not know fails its child; the
 table says so.
 """
@@ -34,6 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
     "default": "",
     "autotune0": "--xla_gpu_autotune_level=0",
+    # the same search as the default (level 4), without initialising, re-initialising and checking its
+    # buffers (XLA's gemm_algorithm_picker: init at >= 2, reinit at >= 3, redzone checks at 4)
+    "autotune1": "--xla_gpu_autotune_level=1",
     "nocmdbuf": "--xla_gpu_enable_command_buffer=",
     "par16": "--xla_gpu_force_compilation_parallelism=16",
 }
