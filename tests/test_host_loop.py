@@ -266,6 +266,8 @@ def test_train_freq_runs_all_its_updates_in_one_call_every_n_vector_steps(tmp_pa
 def test_on_device_keys_are_refused_for_host_envs_and_back(tmp_path):
     with pytest.raises(ValueError, match="unroll_length=4 does not apply to gymnasium"):
         run(_cfg(tmp_path, "x", "unroll_length=4"))
+    with pytest.raises(ValueError, match="n_step=3 does not apply to gymnasium"):  # the on-device trainer's only
+        run(_cfg(tmp_path, "x", "n_step=3"))
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):

@@ -104,11 +104,12 @@ def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     assert "no_such_key" in result.stderr
 
 
-@pytest.mark.parametrize("reset", ["fresh", "pool"])  # pool: the initial-state pool is in the checkpoint too
-def test_resume_continues_to_the_same_result(tmp_path, reset):
-    full = run(tiny_cfg(tmp_path / "full", f"env.reset={reset}"))
-    part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512", f"env.reset={reset}"))
-    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part", f"env.reset={reset}"), resolve=True)
+# pool: the initial-state pool is in the checkpoint too; n_step: so is the window of the last n - 1 steps
+@pytest.mark.parametrize("reset,extra", [("fresh", []), ("pool", []), ("pool", ["n_step=3"])])
+def test_resume_continues_to_the_same_result(tmp_path, reset, extra):
+    full = run(tiny_cfg(tmp_path / "full", f"env.reset={reset}", *extra))
+    part = run(tiny_cfg(tmp_path / "part", "total_env_steps=512", f"env.reset={reset}", *extra))
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part", f"env.reset={reset}", *extra), resolve=True)
     cfg["resume"] = str(part)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

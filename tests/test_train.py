@@ -328,3 +328,73 @@ def test_evaluation_of_an_auto_reset_env_compiles_no_reset(reset):
     assert CountingLifetime.resets == 1  # traced once: the initial reset (the auto-reset's step would add one)
     assert float(out["eval_return_mean"]) == pytest.approx(expected.mean())
     assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())
+
+
+def _reference_n_step(one_step: dict, num_envs: int, n: int, gamma: float) -> dict:
+    """NumPy n-step transitions from the one-step ones (rows in vector-step order, env-minor), per env: the
+    discounted rewards of up to n steps of one episode, the last counted step's next obs, and γ^(k−1) times
+    its not-terminated, k steps counted; an episode ends where the env's next obs is not its next row's obs."""
+    T = len(one_step["reward"]) // num_envs
+    per_env = {k: v.reshape((T, num_envs) + v.shape[1:]) for k, v in one_step.items()}
+    out = {k: [] for k in per_env}
+    for t in range(n - 1, T - 1):  # the stored row of vector step t starts at t − (n − 1); the last step's end is unknown
+        s = t - (n - 1)
+        for e in range(num_envs):
+            reward = 0.0
+            for i in range(n):
+                u = s + i
+                reward += gamma**i * per_env["reward"][u, e]
+                ended = not np.array_equal(per_env["obs"][u + 1, e], per_env["next_obs"][u, e])
+                if ended or i == n - 1:
+                    break
+            out["obs"].append(per_env["obs"][s, e])
+            out["action"].append(per_env["action"][s, e])
+            out["reward"].append(reward)
+            out["next_obs"].append(per_env["next_obs"][u, e])
+            out["discount"].append(gamma**i * per_env["discount"][u, e])
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_n_step_transitions_match_a_numpy_reference_across_terminations_and_time_limits(n):
+    """With n_step = n the buffer holds, from the run's n-th vector step on, the n-step transition of each env
+    starting n − 1 steps earlier (its rows: a NumPy re-derivation from the same run's one-step transitions),
+    which stops at terminations (no bootstrap) and time limits (bootstrap from the final obs); the first
+    n − 1 vector steps store their one-step transitions. Same seed and random actions: same trajectories."""
+    gamma = 0.9
+    small = TQCConfig(n_critics=2, n_quantiles=10, critic_hidden=(32, 32), actor_hidden=(32, 32), gamma=gamma)
+
+    def collect(n_step):
+        kw = dict(num_envs=4, unroll_length=5, updates_per_step=0.2, batch_size=8, buffer_capacity=1000,
+                  warmup_steps=10_000, learning_starts=0, normalize_obs=False, n_step=n_step)
+        cfg = TrainConfig(**kw)
+        env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Scripted(), episode_length=3), cfg.num_envs))
+        trainer = make_trainer(env, env, make_tqc(small, Scripted.observation_size, Scripted.action_size), cfg,
+                               eval_episode_length=3)
+        state = trainer.init(jax.random.key(3))
+        for _ in range(6):
+            state, _ = trainer.iteration(state)
+        size = int(state.buffer.size)
+        return {k: np.asarray(getattr(buffer.view(state.buffer), k))[:size]
+                for k in ("obs", "action", "reward", "discount", "next_obs")}
+
+    one, multi = collect(1), collect(n)
+    num_envs = 4
+    np.testing.assert_array_equal(multi["obs"][: (n - 1) * num_envs], one["obs"][: (n - 1) * num_envs])
+    for k in one:  # the filling steps: their one-step transitions
+        np.testing.assert_allclose(multi[k][: (n - 1) * num_envs], one[k][: (n - 1) * num_envs], rtol=1e-6)
+    ref = _reference_n_step(one, num_envs, n, gamma)
+    rows = slice((n - 1) * num_envs, (n - 1) * num_envs + len(ref["reward"]))
+    for k, v in ref.items():
+        np.testing.assert_allclose(multi[k][rows], v.reshape(multi[k][rows].shape), rtol=1e-5, err_msg=k)
+    # the run covers every case: sums cut by a termination (discount 0), cut short by a time limit (bootstrapped
+    # after k < n steps: γ^(k−1) > γ^(n−1)) and full n-step ones (γ^(n−1))
+    d = ref["discount"]
+    assert (d == 0).any() and np.isclose(d, gamma ** (n - 1)).any() and (d > gamma ** (n - 1) + 1e-6).any()
+
+
+def test_n_step_is_checked():
+    with pytest.raises(ValueError, match="n_step=0 is invalid"):
+        TrainConfig(n_step=0)
+    with pytest.raises(ValueError, match="n_step=2.5 is invalid"):
+        TrainConfig(n_step=2.5)

@@ -39,11 +39,14 @@ class TrainConfig:
     reward_scale: float = 1.0
     scan_unroll: int = 4  # lax.scan unroll of the update loop (10-15% at batch 256 on an H100)
     seed: int = 0
+    # n-step returns: each stored transition sums the discounted rewards of up to n steps of one episode and
+    # bootstraps γ^k later (k <= n, fewer where the episode ends first); 1 is the paper's one-step TD target
+    n_step: int = 1
 
     def __post_init__(self) -> None:
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
                          ("buffer_capacity", 1), ("warmup_steps", 0), ("learning_starts", 0), ("scan_unroll", 1),
-                         ("seed", 0)):
+                         ("seed", 0), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
         for name in ("updates_per_step", "reward_scale"):
             value = getattr(self, name)
@@ -97,6 +100,19 @@ class RunningStats(NamedTuple):
         return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
 
 
+class NStepWindow(NamedTuple):
+    """The last n − 1 one-step transitions of every env, oldest first (each (n − 1, num_envs, ...)), and how
+    many of them are real: the n-step transition that starts at the oldest is complete one step later."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array  # scaled, as stored
+    terminated: jax.Array  # 1.0 at a true termination
+    ended: jax.Array  # 1.0 where the episode ended (termination or time limit)
+    next_obs: jax.Array  # the true next obs (the final one where the episode ended)
+    filled: jax.Array  # int32 in [0, n − 1]
+
+
 class TrainState(NamedTuple):
     agent: AgentState
     buffer: BufferState
@@ -105,6 +121,39 @@ class TrainState(NamedTuple):
     episode_return: jax.Array  # (num_envs,) return of the running episodes
     env_steps: jax.Array  # int32, all envs together
     key: jax.Array
+    nstep: NStepWindow | None = None  # with n_step > 1 only
+
+
+def n_step_transition(window: NStepWindow, step: Transition, terminated: jax.Array, ended: jax.Array,
+                      gamma: jax.Array) -> tuple[Transition, NStepWindow]:
+    """The n-step transition that starts at the window's oldest step, now that `step` (the newest one-step
+    transition, its `terminated` and `ended` flags) completes it, and the window moved on by one step.
+
+    Counting from the start s, the sum runs over the steps s, s+1, ... up to the first that ends the episode,
+    or n steps: reward = Σ_i γ^i r_{s+i}, next_obs the last counted step's, discount = γ^(k−1) · (1 −
+    terminated at it) for k steps counted, so the loss's γ · discount bootstraps γ^k, and not at all after a
+    termination. While the window is still filling (the run's first n − 1 vector steps), the one-step
+    transition of `step` itself is stored instead: every stored transition is a real one."""
+    seq = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), (window.obs, window.action, window.reward,
+                       window.terminated, window.ended, window.next_obs),
+                       (step.obs, step.action, step.reward, terminated, ended, step.next_obs))
+    obs, action, reward, term, end, next_obs = seq  # (n, num_envs, ...)
+    n = reward.shape[0]
+    # counted_i: step s+i is still in the episode of s (no end before it)
+    counted = jnp.concatenate([jnp.ones_like(end[:1]), jnp.cumprod(1.0 - end[:-1], axis=0)])  # (n, num_envs)
+    powers = gamma ** jnp.arange(n, dtype=jnp.float32)  # (n,)
+    n_reward = jnp.sum(counted * powers[:, None] * reward, axis=0)
+    last = jnp.sum(counted, axis=0).astype(jnp.int32) - 1  # (num_envs,) index of the last counted step
+    pick = jax.nn.one_hot(last, n, axis=0, dtype=jnp.float32)  # (n, num_envs)
+    n_next_obs = jnp.einsum("ne,neo->eo", pick, next_obs)
+    n_discount = gamma ** last.astype(jnp.float32) * (1.0 - jnp.sum(pick * term, axis=0))
+    full = window.filled >= n - 1
+    out = Transition(obs=jnp.where(full, obs[0], step.obs), action=jnp.where(full, action[0], step.action),
+                     reward=jnp.where(full, n_reward, step.reward),
+                     discount=jnp.where(full, n_discount, step.discount),
+                     next_obs=jnp.where(full, n_next_obs, step.next_obs))
+    moved = NStepWindow(*(x[1:] for x in seq), filled=jnp.minimum(window.filled + 1, n - 1))
+    return out, moved
 
 
 class Trainer(NamedTuple):
@@ -142,6 +191,14 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             episode_return=jnp.zeros((cfg.num_envs,)),
             env_steps=jnp.zeros((), jnp.int32),
             key=key,
+            nstep=None if cfg.n_step == 1 else NStepWindow(
+                obs=jnp.zeros((cfg.n_step - 1, cfg.num_envs, obs_size)),
+                action=jnp.zeros((cfg.n_step - 1, cfg.num_envs, action_size)),
+                reward=jnp.zeros((cfg.n_step - 1, cfg.num_envs)),
+                terminated=jnp.zeros((cfg.n_step - 1, cfg.num_envs)),
+                ended=jnp.zeros((cfg.n_step - 1, cfg.num_envs)),
+                next_obs=jnp.zeros((cfg.n_step - 1, cfg.num_envs, obs_size)),
+                filled=jnp.zeros((), jnp.int32)),
         )
 
     def env_step(carry, _):
@@ -169,6 +226,10 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             env_steps=state.env_steps + cfg.num_envs,
             key=key,
         )
+        if cfg.n_step > 1:
+            transition, window = n_step_transition(state.nstep, transition, done * (1.0 - truncation), done,
+                                                   state.agent.hparams.gamma)
+            new_state = new_state._replace(nstep=window)
         return new_state, (transition, finished)
 
     def learn(state: TrainState) -> tuple[AgentState, dict]:
