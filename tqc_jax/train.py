@@ -132,7 +132,8 @@ def n_step_transition(window: NStepWindow, step: Transition, terminated: jax.Arr
     Counting from the start s, the sum runs over the steps s, s+1, ... up to the first that ends the episode,
     or n steps: reward = Σ_i γ^i r_{s+i}, next_obs the last counted step's, discount = γ^(k−1) · (1 −
     terminated at it) for k steps counted, so the loss's γ · discount bootstraps γ^k, and not at all after a
-    termination. While the window is still filling (the run's first n − 1 vector steps), the one-step
+    termination. As in the usual n-step SAC, the entropy bonuses of the intermediate steps are left out: the
+    target's α log π is the bootstrap step's only. While the window is still filling (the run's first n − 1 vector steps), the one-step
     transition of `step` itself is stored instead: every stored transition is a real one."""
     seq = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), (window.obs, window.action, window.reward,
                        window.terminated, window.ended, window.next_obs),
