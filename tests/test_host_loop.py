@@ -266,8 +266,6 @@ def test_train_freq_runs_all_its_updates_in_one_call_every_n_vector_steps(tmp_pa
 def test_on_device_keys_are_refused_for_host_envs_and_back(tmp_path):
     with pytest.raises(ValueError, match="unroll_length=4 does not apply to gymnasium"):
         run(_cfg(tmp_path, "x", "unroll_length=4"))
-    with pytest.raises(ValueError, match="n_step=3 does not apply to gymnasium"):  # the on-device trainer's only
-        run(_cfg(tmp_path, "x", "n_step=3"))
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
@@ -531,3 +529,76 @@ def test_the_random_flag_costs_the_step_no_transfer_and_no_program_of_its_own():
                 carry, action, _ = trainer.step(carry, rows, flag, learn, 4)
             assert np.all(np.abs(np.asarray(action)) <= 1.0)
     assert trainer.store_programs() == 1 and trainer.compiled_programs() == {4: 1}
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_host_n_step_transitions_match_a_numpy_reference_and_skip_reset_steps(n):
+    """NStepPacker on the scripted env (episodes alternately terminate at t = 3 and hit the 5-step time limit;
+    reward 1 a step): after the first n − 1 vector steps (their one-step transitions), each env's stored row
+    is the n-step transition that starts n − 1 steps earlier, re-derived in NumPy from the one-step rows;
+    a start on a next-step auto-reset step stores nothing, and no sum crosses an episode's end."""
+    from tqc_jax.host_loop import NStepPacker
+
+    gamma, envs_n, steps = 0.9, 2, 40
+    env = GymVectorEnv("TqcScripted-v0", num_envs=envs_n)
+    obs = env.reset(seed=0)
+    packer = NStepPacker(n, envs_n, 3, 2, np.full(envs_n, gamma))
+    one_step, multi = [], []
+    packed1 = np.empty((envs_n, 3 + 2 + 2 + 3 + 1), np.float32)
+    packed = np.empty_like(packed1)
+    for _ in range(steps):
+        action = np.zeros((envs_n, 2), np.float32)
+        step = env.step(action)
+        one_step.append(fill_packed(packed1, obs, action, step, 1.0).copy())
+        multi.append(packer.fill(packed, obs, action, step, 1.0).copy())
+        obs = step["next_obs"]
+    one_step, multi = np.array(one_step), np.array(multi)  # (steps, envs, 11)
+    np.testing.assert_array_equal(multi[: n - 1], one_step[: n - 1])  # the window filling: one-step rows
+    checked = 0
+    for e in range(envs_n):
+        for s in range(0, steps - n + 1):
+            row = multi[s + n - 1, e]
+            if one_step[s, e, -1] == 0:  # a reset step starts nothing
+                assert row[-1] == 0
+                continue
+            reward = 0.0
+            for i in range(n):
+                r = one_step[s + i, e]
+                reward += gamma**i * r[5]
+                ended = r[6] == 0 or r[8] == 5  # terminated, or the time limit's last step
+                if ended or i == n - 1:
+                    break
+            assert row[-1] == 1 and row[0] == one_step[s, e, 0] and row[1] == one_step[s, e, 1]
+            np.testing.assert_allclose(row[5], reward, rtol=1e-6)
+            np.testing.assert_allclose(row[6], gamma**i * r[6], rtol=1e-6)
+            np.testing.assert_array_equal(row[7:10], r[7:10])
+            assert row[7] == row[0]  # the same episode: no sum links two episodes
+            checked += 1
+    assert checked > 40
+    d = multi[n - 1:, :, 6][multi[n - 1:, :, -1] == 1]
+    assert (d == 0).any() and np.isclose(d, gamma ** (n - 1)).any() and (d > gamma ** (n - 1) + 1e-6).any()
+
+
+def test_a_host_run_with_n_step_learns_its_schedule(tmp_path):
+    """n_step through the CLI config: the run goes through, with the usual update count."""
+    run_dir = run(_cfg(tmp_path, "n3", "n_step=3", "total_env_steps=200", "warmup_steps=40", "learning_starts=40",
+                       "batch_size=16", "eval_every=200", "checkpoint_every=200"))
+    last = list(csv.DictReader((run_dir / "metrics.csv").open()))[-1]
+    assert int(last["env_steps"]) == 200 and int(last["updates"]) > 0 and last["critic_loss"] not in ("", None)
+
+
+def test_host_n_step_uses_each_lanes_own_gamma(tmp_path, monkeypatch):
+    """With lanes of their own gamma (lane_hparams), each env row's n-step sums use its lane's."""
+    import tqc_jax.host_loop as host_loop
+
+    made = []
+    real = host_loop.NStepPacker
+
+    def spy(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(host_loop, "NStepPacker", spy)
+    run(_cfg(tmp_path, "lanes", "n_step=2", "num_seeds=2", "+lane_hparams={gamma:[0.99,0.5]}", "total_env_steps=60",
+             "warmup_steps=20", "learning_starts=20", "batch_size=8", "eval_every=60", "checkpoint_every=60"))
+    np.testing.assert_allclose(made[0].gamma, [0.99, 0.99, 0.5, 0.5], rtol=1e-6)

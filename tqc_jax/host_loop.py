@@ -68,6 +68,7 @@ class HostConfig:
     max_episodes: int | None = None  # stop after this many training episodes (e.g. "within 1000 episodes")
     solved_return: float | None = None  # stop once the mean of the last 10 training episodes reaches this
     num_seeds: int = 1  # lanes: seeds seed .. seed + num_seeds - 1 trained at once in one process (vmapped)
+    n_step: int = 1  # n-step returns (NStepPacker); 1: the paper's one-step target
     # lanes with their own traced settings (HParams fields: gamma, tau, actor_lr, critic_lr, alpha_lr,
     # target_entropy, n_dropped_per_critic): name -> one value per lane, e.g. {"gamma": [0.99, 0.98]}
     lane_hparams: Any = None
@@ -82,7 +83,7 @@ class HostConfig:
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
-                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1)):
+                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
         for name in ("batch_size_start", "learning_starts"):
             value = getattr(self, name)
@@ -424,6 +425,52 @@ def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: d
     return packed
 
 
+class NStepPacker:
+    """n-step transitions for the host loop, built on the host from each env's last n − 1 vector steps, as
+    the on-device trainer's `train.n_step_transition` builds them on the device (the same sums, cut at the
+    first step that ends the episode, discount γ^(k−1) × not-terminated for k steps counted; the entropy
+    bonuses of the intermediate steps left out). Each vector step writes, per env, the transition that
+    starts n − 1 vector steps earlier, kept where that start was a real transition (not a next-step
+    auto-reset step, which never lies inside a counted sum: it only follows an ended step). The run's
+    first n − 1 vector steps write their one-step transitions. A resume starts a fresh window, as the host
+    simulators restart their episodes anyway."""
+
+    def __init__(self, n: int, num_rows: int, obs_size: int, action_size: int, gamma: np.ndarray):
+        self.n, self.filled = n, 0
+        self.gamma = np.broadcast_to(np.asarray(gamma, np.float64), (num_rows,))  # one per env row
+        m = n - 1
+        self.obs, self.next_obs = np.zeros((m, num_rows, obs_size)), np.zeros((m, num_rows, obs_size))
+        self.action = np.zeros((m, num_rows, action_size))
+        self.reward, self.terminated, self.ended, self.valid = (np.zeros((m, num_rows)) for _ in range(4))
+
+    def fill(self, packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
+             reward_scale: float) -> np.ndarray:
+        """`fill_packed` with the n-step transitions: the vector step's single host→device array."""
+        if self.filled < self.n - 1:
+            fill_packed(packed, obs, action, step, reward_scale)
+        now = (obs, action, step["reward"] * reward_scale, step["terminated"].astype(np.float64),
+               (step["terminated"] | step["truncated"]).astype(np.float64), step["next_obs"],
+               step["valid"].astype(np.float64))
+        seq = [np.concatenate([w, np.asarray(x, np.float64)[None]]) for w, x in
+               zip((self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid), now)]
+        s_obs, s_action, s_reward, s_term, s_end, s_next, s_valid = seq  # (n, num_rows, ...)
+        if self.filled >= self.n - 1:
+            counted = np.concatenate([np.ones_like(s_end[:1]), np.cumprod(1.0 - s_end[:-1], axis=0)])  # (n, rows)
+            powers = self.gamma[None, :] ** np.arange(self.n)[:, None]  # (n, rows)
+            last = counted.sum(axis=0).astype(np.int64) - 1  # the last counted step of each row's sum
+            rows = np.arange(len(last))
+            o, a = s_obs.shape[2], s_action.shape[2]
+            packed[:, :o] = s_obs[0]
+            packed[:, o:o + a] = s_action[0]
+            packed[:, o + a] = np.sum(counted * powers * s_reward, axis=0)
+            packed[:, o + a + 1] = self.gamma**last * (1.0 - s_term[last, rows])
+            packed[:, o + a + 2:-1] = s_next[last, rows]
+            packed[:, -1] = s_valid[0]
+        self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid = (x[1:] for x in seq)
+        self.filled = min(self.filled + 1, self.n - 1)
+        return packed
+
+
 def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats, seed: int) -> dict:
     """One episode per eval env with the deterministic policy: return and length statistics."""
     obs = eval_env.reset(seed=seed)
@@ -522,6 +569,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                              env_steps < hc.warmup_steps))
     carry = (agent_state, buffer_state, stats, key)
     packed = np.empty((lanes * n, trainer.row_size + 1), np.float32)
+    nstep = None
+    if hc.n_step > 1:  # each env row's gamma: its lane's (lane_hparams) or the config's
+        gamma = np.repeat(np.asarray(agent_state.hparams.gamma, np.float64).reshape(-1), lanes * n // max(
+            np.size(agent_state.hparams.gamma), 1))
+        nstep = NStepPacker(hc.n_step, lanes * n, env.observation_size, env.action_size, gamma)
     # where a vector step's wall time goes, summed since the last metrics row (written there as shares):
     # the host simulators, handing the jitted step to the device, and waiting for the action back
     phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
@@ -550,7 +602,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             except Exception:
                 interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
                 raise
-            fill_packed(packed, obs, action, step, hc.reward_scale)
+            if nstep is None:
+                fill_packed(packed, obs, action, step, hc.reward_scale)
+            else:
+                nstep.fill(packed, obs, action, step, hc.reward_scale)
             t_b = time.perf_counter()
             phase["t_env"] += t_b - t_a
             stored_per_lane = step["valid"].reshape(lanes, n).sum(axis=1)
