@@ -43,7 +43,7 @@ from tqc_jax import buffer
 from tqc_jax.agent import Agent, AgentState, Transition
 from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
-from tqc_jax.train import RunningStats
+from tqc_jax.train import RunningStats, n_step_sums
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,7 +224,7 @@ class StackedMetrics(Mapping):
     array to the host once."""
 
     def __init__(self, layout: tuple[tuple[str, tuple[int, ...]], ...], values: jax.Array):
-        self.layout, self.values, self._host = layout, values, None
+        self.values, self._host = values, None
         self._slices, start = {}, 0
         for name, shape in layout:
             size = math.prod(shape)
@@ -426,10 +426,9 @@ def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: d
 
 
 class NStepPacker:
-    """n-step transitions for the host loop, built on the host from each env's last n − 1 vector steps, as
-    the on-device trainer's `train.n_step_transition` builds them on the device (the same sums, cut at the
-    first step that ends the episode, discount γ^(k−1) × not-terminated for k steps counted; the entropy
-    bonuses of the intermediate steps left out). Each vector step writes, per env, the transition that
+    """n-step transitions for the host loop, built on the host from each env's last n − 1 vector steps with
+    the on-device trainer's sums (`train.n_step_sums`, in NumPy here; the entropy bonuses of the intermediate
+    steps left out). Each vector step writes, per env, the transition that
     starts n − 1 vector steps earlier, kept where that start was a real transition (not a next-step
     auto-reset step, which never lies inside a counted sum: it only follows an ended step). The run's
     first n − 1 vector steps write their one-step transitions. A resume starts a fresh window, as the host
@@ -455,16 +454,13 @@ class NStepPacker:
                zip((self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid), now)]
         s_obs, s_action, s_reward, s_term, s_end, s_next, s_valid = seq  # (n, num_rows, ...)
         if self.filled >= self.n - 1:
-            counted = np.concatenate([np.ones_like(s_end[:1]), np.cumprod(1.0 - s_end[:-1], axis=0)])  # (n, rows)
-            powers = self.gamma[None, :] ** np.arange(self.n)[:, None]  # (n, rows)
-            last = counted.sum(axis=0).astype(np.int64) - 1  # the last counted step of each row's sum
-            rows = np.arange(len(last))
+            reward, discount, next_obs = n_step_sums(np, self.gamma, s_reward, s_term, s_end, s_next)
             o, a = s_obs.shape[2], s_action.shape[2]
             packed[:, :o] = s_obs[0]
             packed[:, o:o + a] = s_action[0]
-            packed[:, o + a] = np.sum(counted * powers * s_reward, axis=0)
-            packed[:, o + a + 1] = self.gamma**last * (1.0 - s_term[last, rows])
-            packed[:, o + a + 2:-1] = s_next[last, rows]
+            packed[:, o + a] = reward
+            packed[:, o + a + 1] = discount
+            packed[:, o + a + 2:-1] = next_obs
             packed[:, -1] = s_valid[0]
         self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid = (x[1:] for x in seq)
         self.filled = min(self.filled + 1, self.n - 1)
@@ -571,8 +567,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     packed = np.empty((lanes * n, trainer.row_size + 1), np.float32)
     nstep = None
     if hc.n_step > 1:  # each env row's gamma: its lane's (lane_hparams) or the config's
-        gamma = np.repeat(np.asarray(agent_state.hparams.gamma, np.float64).reshape(-1), lanes * n // max(
-            np.size(agent_state.hparams.gamma), 1))
+        gamma = np.repeat(np.atleast_1d(np.asarray(agent_state.hparams.gamma, np.float64)), n)  # (lanes · n,)
         nstep = NStepPacker(hc.n_step, lanes * n, env.observation_size, env.action_size, gamma)
     # where a vector step's wall time goes, summed since the last metrics row (written there as shares):
     # the host simulators, handing the jitted step to the device, and waiting for the action back

@@ -124,36 +124,44 @@ class TrainState(NamedTuple):
     nstep: NStepWindow | None = None  # with n_step > 1 only
 
 
+def n_step_sums(xp: Any, gamma: Any, reward: Any, terminated: Any, ended: Any, next_obs: Any) -> tuple:
+    """(reward, discount, next_obs) of the n-step transitions that start at index 0 of steps (n, rows, ...),
+    in `xp` (jax.numpy on the device, NumPy in the host loop): the sum runs up to the first step that ends
+    the episode, or n steps, reward = Σ_i γ^i r_i, next_obs the last counted step's, and discount = γ^(k−1)
+    · (1 − terminated at it) for k steps counted, so the loss's γ · discount bootstraps γ^k, and not at all
+    after a termination. `gamma`: a scalar or one per row."""
+    n = reward.shape[0]
+    # counted_i: step i is still in the episode of step 0 (no end before it)
+    counted = xp.concatenate([xp.ones_like(ended[:1]), xp.cumprod(1.0 - ended[:-1], axis=0)])  # (n, rows)
+    gamma = xp.asarray(gamma, reward.dtype)
+    powers = gamma[None] ** xp.arange(n).astype(reward.dtype)[:, None]  # (n, 1) or (n, rows)
+    last = xp.sum(counted, axis=0).astype(xp.int32) - 1  # (rows,) index of the last counted step
+    terminated_last = xp.take_along_axis(terminated, last[None], axis=0)[0]
+    next_obs_last = xp.take_along_axis(next_obs, last[None, :, None], axis=0)[0]
+    discount = gamma ** last.astype(reward.dtype) * (1.0 - terminated_last)
+    return xp.sum(counted * powers * reward, axis=0), discount, next_obs_last
+
+
 def n_step_transition(window: NStepWindow, step: Transition, terminated: jax.Array, ended: jax.Array,
                       gamma: jax.Array) -> tuple[Transition, NStepWindow]:
     """The n-step transition that starts at the window's oldest step, now that `step` (the newest one-step
     transition, its `terminated` and `ended` flags) completes it, and the window moved on by one step.
 
-    Counting from the start s, the sum runs over the steps s, s+1, ... up to the first that ends the episode,
-    or n steps: reward = Σ_i γ^i r_{s+i}, next_obs the last counted step's, discount = γ^(k−1) · (1 −
-    terminated at it) for k steps counted, so the loss's γ · discount bootstraps γ^k, and not at all after a
-    termination. As in the usual n-step SAC, the entropy bonuses of the intermediate steps are left out: the
-    target's α log π is the bootstrap step's only. While the window is still filling (the run's first n − 1 vector steps), the one-step
-    transition of `step` itself is stored instead: every stored transition is a real one."""
+    The sums are `n_step_sums`'. As in the usual n-step SAC, the entropy bonuses of the intermediate steps are
+    left out: the target's α log π is the bootstrap step's only. While the window is still filling (the run's
+    first n − 1 vector steps), the one-step transition of `step` itself is stored instead: every stored
+    transition is a real one."""
     seq = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), (window.obs, window.action, window.reward,
                        window.terminated, window.ended, window.next_obs),
                        (step.obs, step.action, step.reward, terminated, ended, step.next_obs))
     obs, action, reward, term, end, next_obs = seq  # (n, num_envs, ...)
-    n = reward.shape[0]
-    # counted_i: step s+i is still in the episode of s (no end before it)
-    counted = jnp.concatenate([jnp.ones_like(end[:1]), jnp.cumprod(1.0 - end[:-1], axis=0)])  # (n, num_envs)
-    powers = gamma ** jnp.arange(n, dtype=jnp.float32)  # (n,)
-    n_reward = jnp.sum(counted * powers[:, None] * reward, axis=0)
-    last = jnp.sum(counted, axis=0).astype(jnp.int32) - 1  # (num_envs,) index of the last counted step
-    pick = jax.nn.one_hot(last, n, axis=0, dtype=jnp.float32)  # (n, num_envs)
-    n_next_obs = jnp.einsum("ne,neo->eo", pick, next_obs)
-    n_discount = gamma ** last.astype(jnp.float32) * (1.0 - jnp.sum(pick * term, axis=0))
-    full = window.filled >= n - 1
+    n_reward, n_discount, n_next_obs = n_step_sums(jnp, gamma, reward, term, end, next_obs)
+    full = window.filled >= reward.shape[0] - 1
     out = Transition(obs=jnp.where(full, obs[0], step.obs), action=jnp.where(full, action[0], step.action),
                      reward=jnp.where(full, n_reward, step.reward),
                      discount=jnp.where(full, n_discount, step.discount),
                      next_obs=jnp.where(full, n_next_obs, step.next_obs))
-    moved = NStepWindow(*(x[1:] for x in seq), filled=jnp.minimum(window.filled + 1, n - 1))
+    moved = NStepWindow(*(x[1:] for x in seq), filled=jnp.minimum(window.filled + 1, reward.shape[0] - 1))
     return out, moved
 
 
