@@ -27,29 +27,48 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# ours at one env in variants, run side by side (--ours-variants): extra overrides, and module switches set in
+# child_ours. "default" is the loop as shipped.
+OURS_VARIANTS: dict[str, tuple[str, ...]] = {"default": (), "nocopy": (), "pin": ()}
+OURS_VARIANT_HELP = {"default": "the loop as shipped",
+                     "nocopy": "the action's device-to-host copy asked for only at the fetch (host_loop.ASYNC_ACTION_COPY off)",
+                     "pin": "the Python thread on a core of its own, JAX's threads on the rest (host_loop.pin_main_thread)"}
 CONFIGS = {
     "a": dict(n_critics=5, critic_hidden=[512, 512, 512]),
     "b": dict(n_critics=2, critic_hidden=[256, 256]),
 }
 
 
-def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes: int = 1, train_freq: int = 1) -> dict:
+def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes: int = 1, train_freq: int = 1,
+               variant: str = "default") -> dict:
     import csv
 
     from hydra import compose, initialize_config_dir
 
+    from tqc_jax import host_loop
     from tqc_jax.run import run
+
+    if variant not in OURS_VARIANTS:
+        raise SystemExit(f"--ours-variants: {variant!r} is not one of {sorted(OURS_VARIANTS)}")
+    extra = list(OURS_VARIANTS[variant])
+    if variant == "nocopy":
+        host_loop.ASYNC_ACTION_COPY = False
+    if variant == "pin":  # once JAX's client (and its threads) is up, before the run builds anything
+        import jax
+
+        jax.devices()
+        print(f"pinned: {host_loop.pin_main_thread()}", flush=True)
 
     c = CONFIGS[cfg]
     total = warm + steps
     run_name = (f"ours_{cfg}_{num_envs}" + (f"_lanes{lanes}" if lanes > 1 else "")
-                + (f"_tf{train_freq}" if train_freq > 1 else ""))
+                + (f"_tf{train_freq}" if train_freq > 1 else "") + (f"_{variant}" if variant != "default" else ""))
     overrides = ["env=gym", "env.id=Pendulum-v1", f"num_envs={num_envs}", "utd=1.0", f"total_env_steps={total}",
                  "warmup_steps=256", "learning_starts=256", "batch_size=256", f"eval_every={warm}",
                  f"checkpoint_every={10 * total}", "eval_envs=1", "normalize_obs=false", "progress=false",
                  f"algo.n_critics={c['n_critics']}", f"algo.critic_hidden={c['critic_hidden']}".replace(" ", ""),
                  "algo.n_quantiles=25", "algo.n_dropped_per_critic=2", f"num_seeds={lanes}", f"train_freq={train_freq}",
-                 f"run_dir={out / run_name}"]
+                 f"run_dir={out / run_name}"] + extra
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base=None):
         run_dir = run(compose("config", overrides=overrides))
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
@@ -63,7 +82,7 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
     # the host loop's own split of its last logging span: host simulators / dispatch / wait for the action
     shares = {k: float(last[k]) for k in ("env_share", "dispatch_share", "wait_share") if last.get(k) not in (None, "")}
     # with lanes, env_steps and updates are each lane's: updates/s is per lane (the lanes' total is x lanes)
-    return dict(impl="tqc_jax host loop", cfg=cfg, num_envs=num_envs, lanes=lanes, train_freq=train_freq,
+    return dict(impl="tqc_jax host loop" + (f" [{variant}]" if variant != "default" else ""), cfg=cfg, num_envs=num_envs, lanes=lanes, train_freq=train_freq,
                 updates_per_s=dupd / dt,
                 env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals),
                 **shares)
@@ -119,37 +138,43 @@ def main(argv: list[str]) -> None:
     p.add_argument("--train-freq", type=int, default=1,
                    help="every library: updates in calls of this many every this many env steps (SB3's train_freq "
                         "= gradient_steps; ours: train_freq); default 1, an update every step")
+    p.add_argument("--ours-variants", default="default",
+                   help="ours: each 1-env run in these variants, comma-separated, side by side: "
+                        + "; ".join(f"{k}: {v}" for k, v in OURS_VARIANT_HELP.items()))
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--_child", nargs=4, help=argparse.SUPPRESS)
+    p.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     tf = f"_tf{a.train_freq}" if a.train_freq > 1 else ""  # result files of the default keep their names
     if a.quick:
         a.warm, a.steps = 400, 300
     if a._child:
-        lib, cfg, n, lanes = a._child
-        result = (child_ours(cfg, int(n), a.warm, a.steps, a.out, int(lanes), a.train_freq) if lib == "ours"
+        lib, cfg, n, lanes, variant = a._child
+        result = (child_ours(cfg, int(n), a.warm, a.steps, a.out, int(lanes), a.train_freq, variant) if lib == "ours"
                   else child_peer(lib, cfg, a.warm, a.steps, a.train_freq))
+        var = f"_{variant}" if variant != "default" else ""
         import jax
 
         result.update(device=str(jax.devices()[0].device_kind), date=time.strftime("%Y-%m-%d"), warm=a.warm)
-        (a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}.json").write_text(json.dumps(result, indent=1))
+        (a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}{var}.json").write_text(json.dumps(result, indent=1))
         return
     jobs = []
     for lib in a.only.split(","):
         for cfg in a.configs.split(","):
-            jobs.append((lib, cfg, 1, 1))
+            for variant in (a.ours_variants.split(",") if lib == "ours" else ["default"]):
+                jobs.append((lib, cfg, 1, 1, variant))
             if lib == "ours" and a.envs:
-                jobs.append((lib, cfg, a.envs, 1))
+                jobs.append((lib, cfg, a.envs, 1, "default"))
             if lib == "ours" and a.lanes > 1:
-                jobs.append((lib, cfg, 1, a.lanes))
+                jobs.append((lib, cfg, 1, a.lanes, "default"))
     results = []
-    for lib, cfg, n, lanes in jobs:
+    for lib, cfg, n, lanes, variant in jobs:
+        var = f"_{variant}" if variant != "default" else ""
         cmd = [sys.executable, __file__, "--out", str(a.out), "--warm", str(a.warm), "--steps", str(a.steps),
-               "--train-freq", str(a.train_freq), "--_child", lib, cfg, str(n), str(lanes)]
+               "--train-freq", str(a.train_freq), "--_child", lib, cfg, str(n), str(lanes), variant]
         cmd += ["--quick"] if a.quick else []
         rc = subprocess.run(cmd, cwd=ROOT).returncode
-        path = a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}.json"
+        path = a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}{var}.json"
         if path.exists():
             results.append(json.loads(path.read_text()))
         else:
@@ -162,12 +187,14 @@ def main(argv: list[str]) -> None:
         lines.append(f"| {r['impl']} | {r['cfg']} | {r['num_envs']} | {r.get('lanes', 1)} | {r.get('train_freq', 1)} | "
                      f"{r['updates_per_s']:,.0f} | "
                      f"{r['env_steps_per_s']:,.0f} | {r['timed_s']:.1f} | {split} |")
-    by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results if r.get("lanes", 1) == 1}
+    by = {(r["impl"].split()[0], r["cfg"], r["num_envs"]): r["updates_per_s"] for r in results
+          if r.get("lanes", 1) == 1 and not r["impl"].startswith("tqc_jax")}
     for cfg in a.configs.split(","):
-        ours = by.get(("tqc_jax", cfg, 1))
-        for peer in ("sb3-contrib", "SBX"):
-            if ours and by.get((peer, cfg, 1)):
-                lines.append(f"- cfg {cfg}, 1 env: ours / {peer} = {ours / by[(peer, cfg, 1)]:.1f}x")
+        for r in [r for r in results if r["impl"].startswith("tqc_jax") and r["cfg"] == cfg and r["num_envs"] == 1
+                  and r.get("lanes", 1) == 1]:
+            for peer in ("sb3-contrib", "SBX"):
+                if by.get((peer, cfg, 1)):
+                    lines.append(f"- cfg {cfg}, 1 env: {r['impl']} / {peer} = {r['updates_per_s'] / by[(peer, cfg, 1)]:.1f}x")
     table = "\n".join(lines)
     (a.out / "host_loop_throughput.md").write_text(table + "\n")
     print(table)

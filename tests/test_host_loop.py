@@ -602,3 +602,47 @@ def test_host_n_step_uses_each_lanes_own_gamma(tmp_path, monkeypatch):
     run(_cfg(tmp_path, "lanes", "n_step=2", "num_seeds=2", "+lane_hparams={gamma:[0.99,0.5]}", "total_env_steps=60",
              "warmup_steps=20", "learning_starts=20", "batch_size=8", "eval_every=60", "checkpoint_every=60"))
     np.testing.assert_allclose(made[0].gamma, [0.99, 0.99, 0.5, 0.5], rtol=1e-6)
+
+
+def test_the_early_action_copy_changes_no_result(tmp_path, monkeypatch):
+    """host_loop.ASYNC_ACTION_COPY only moves when the action's device→host copy is asked for: two runs of
+    the same seed, with and without it, write the same episodes and end with the same policy, bit for bit."""
+    from tqc_jax import host_loop, load_policy
+
+    obs = np.random.default_rng(0).normal(size=(7, 3)).astype(np.float32)
+    outs = {}
+    for on in (True, False):
+        monkeypatch.setattr(host_loop, "ASYNC_ACTION_COPY", on)
+        run_dir = run(_cfg(tmp_path, f"copy_{on}", "total_env_steps=160", "warmup_steps=40", "learning_starts=40",
+                           "eval_every=1000", "checkpoint_every=1000"))
+        episodes = [(r["episode"], r["return"]) for r in csv.DictReader((run_dir / "episodes.csv").open())]
+        outs[on] = episodes, np.asarray(load_policy(run_dir)(obs))
+    assert outs[True][0] == outs[False][0] and len(outs[True][0]) > 0
+    assert np.array_equal(outs[True][1], outs[False][1])
+
+
+def test_pin_main_thread_gives_the_caller_a_core_of_its_own():
+    import os
+    import threading
+
+    from tqc_jax.host_loop import pin_main_thread
+
+    before = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")}
+    cores = sorted(os.sched_getaffinity(0))
+    try:
+        if len(cores) < 2:
+            with pytest.raises(ValueError, match="at least 2 usable cores"):
+                pin_main_thread()
+            return
+        got = pin_main_thread()
+        assert got == {"main": cores[0], "others": cores[1:]}
+        assert os.sched_getaffinity(threading.get_native_id()) == {cores[0]}
+        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+            if tid != threading.get_native_id():
+                assert os.sched_getaffinity(tid) == set(cores[1:])
+    finally:
+        for tid, mask in before.items():
+            try:
+                os.sched_setaffinity(tid, mask)
+            except OSError:
+                pass

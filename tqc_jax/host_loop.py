@@ -411,6 +411,31 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
                        store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size)
 
 
+# Queue the action's device→host copy right after the step is dispatched, so it starts the moment the step
+# ends on the device and the bookkeeping below runs meanwhile; without it the copy is only asked for at the
+# fetch (`np.asarray`). Results are the same either way; a switch for benchmarks/host_loop_throughput.py.
+ASYNC_ACTION_COPY = True
+
+
+def pin_main_thread() -> dict:
+    """The calling (Python) thread on one core of its own, every other thread of the process (JAX's runtime,
+    once its client is up) on the remaining usable cores; threads created later inherit their creator's
+    set. Returns {"main": core, "others": cores}; needs 2 usable cores (ValueError otherwise)."""
+    import os
+    import threading
+
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise ValueError(f"pinning the host loop's thread needs at least 2 usable cores; this process has {len(cores)}")
+    me = threading.get_native_id()
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setaffinity(tid, {cores[0]} if tid == me else set(cores[1:]))
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return {"main": cores[0], "others": cores[1:]}
+
+
 def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
                 reward_scale: float) -> np.ndarray:
     """One vector step as the buffer's rows (obs, action, reward, discount, next_obs) plus a keep-mask
@@ -617,6 +642,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             t_b = time.perf_counter()
             carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
                                                            batch_size)
+            if ASYNC_ACTION_COPY:  # the action's device→host copy queued behind the step now, not at the fetch
+                action_dev.copy_to_host_async()
             phase["t_dispatch"] += time.perf_counter() - t_b
             if learn_now:
                 updates += hc.updates_per_call
