@@ -29,10 +29,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # ours at one env in variants, run side by side (--ours-variants): extra overrides, and module switches set in
 # child_ours. "default" is the loop as shipped.
-OURS_VARIANTS: dict[str, tuple[str, ...]] = {"default": (), "nocopy": (), "pin": ()}
+OURS_VARIANTS: dict[str, tuple[str, ...]] = {"default": (), "nocopy": (), "nopin": ("pin_thread=false",)}
 OURS_VARIANT_HELP = {"default": "the loop as shipped",
                      "nocopy": "the action's device-to-host copy asked for only at the fetch (host_loop.ASYNC_ACTION_COPY off)",
-                     "pin": "the Python thread on a core of its own, JAX's threads on the rest (host_loop.pin_main_thread)"}
+                     "nopin": "pin_thread=false: the Python thread not pinned (pinned by default on GPUs since session 12)"}
 CONFIGS = {
     "a": dict(n_critics=5, critic_hidden=[512, 512, 512]),
     "b": dict(n_critics=2, critic_hidden=[256, 256]),
@@ -53,12 +53,6 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
     extra = list(OURS_VARIANTS[variant])
     if variant == "nocopy":
         host_loop.ASYNC_ACTION_COPY = False
-    if variant == "pin":  # once JAX's client (and its threads) is up, before the run builds anything
-        import jax
-
-        jax.devices()
-        print(f"pinned: {host_loop.pin_main_thread()}", flush=True)
-
     c = CONFIGS[cfg]
     total = warm + steps
     run_name = (f"ours_{cfg}_{num_envs}" + (f"_lanes{lanes}" if lanes > 1 else "")

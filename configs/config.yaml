@@ -37,6 +37,7 @@ max_episodes: null        # stop after this many training episodes
 solved_return: null       # stop once the mean of the last 10 training episode returns reaches this
 num_seeds: 1              # lanes: seeds seed..seed+num_seeds-1 trained at once, vmapped in one process
 lane_hparams: null        # lanes' own settings, one value per lane: {gamma: [0.99, 0.98], critic_lr: [3e-4, 7e-4]}
+pin_thread: auto          # the loop's Python thread on its own core (auto: on GPU/TPU with >= 2 cores); true / false
 
 hydra:
   run:

@@ -646,3 +646,35 @@ def test_pin_main_thread_gives_the_caller_a_core_of_its_own():
                 os.sched_setaffinity(tid, mask)
             except OSError:
                 pass
+
+
+def test_pin_thread_pins_during_the_run_and_restores_after(tmp_path, monkeypatch, capsys):
+    """pin_thread=true pins the loop's thread while the loop runs (seen from inside the env step) and gives
+    every thread its cores back after; "auto" does not pin on the CPU backend; other values are refused."""
+    import os
+    import threading
+
+    from tqc_jax import host_loop
+    from tqc_jax.host_loop import HostConfig, resolve_pin
+
+    assert resolve_pin("auto") is False and resolve_pin(True) is True and resolve_pin(False) is False
+    with pytest.raises(ValueError, match="pin_thread='yes' is invalid: must be auto, true or false"):
+        HostConfig(pin_thread="yes")
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        pytest.skip("pinning needs 2 usable cores")
+    seen = []
+    real_step = GymVectorEnv.step
+
+    def step(self, action):
+        seen.append(os.sched_getaffinity(threading.get_native_id()))
+        return real_step(self, action)
+
+    monkeypatch.setattr(GymVectorEnv, "step", step)
+    before = os.sched_getaffinity(threading.get_native_id())
+    run(_cfg(tmp_path, "pin", "total_env_steps=40", "warmup_steps=40", "eval_every=1000", "checkpoint_every=1000",
+             "pin_thread=true"))
+    assert seen and all(s == {cores[0]} for s in seen)
+    assert "pin_thread: the loop's thread on core" in capsys.readouterr().out
+    assert os.sched_getaffinity(threading.get_native_id()) == before
+    assert host_loop.resolve_pin("auto") is False  # this process's backend is the CPU

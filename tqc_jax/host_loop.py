@@ -69,6 +69,9 @@ class HostConfig:
     solved_return: float | None = None  # stop once the mean of the last 10 training episodes reaches this
     num_seeds: int = 1  # lanes: seeds seed .. seed + num_seeds - 1 trained at once in one process (vmapped)
     n_step: int = 1  # n-step returns (NStepPacker); 1: the paper's one-step target
+    # the loop's Python thread on a core of its own during the run, JAX's threads on the others (pin_main_thread):
+    # "auto" pins on GPU/TPU backends with >= 2 usable cores (+30% updates/s at one env on an H100, session 12)
+    pin_thread: Any = "auto"
     # lanes with their own traced settings (HParams fields: gamma, tau, actor_lr, critic_lr, alpha_lr,
     # target_entropy, n_dropped_per_critic): name -> one value per lane, e.g. {"gamma": [0.99, 0.98]}
     lane_hparams: Any = None
@@ -96,6 +99,8 @@ class HostConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name}={value!r} is invalid: must be a finite number > 0")
+        if not (isinstance(self.pin_thread, bool) or self.pin_thread == "auto"):
+            raise ValueError(f"pin_thread={self.pin_thread!r} is invalid: must be auto, true or false")
         if not isinstance(self.normalize_obs, bool):
             raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
         if self.lane_hparams is not None:
@@ -436,6 +441,16 @@ def pin_main_thread() -> dict:
     return {"main": cores[0], "others": cores[1:]}
 
 
+def resolve_pin(setting: Any) -> bool:
+    """Whether `pin_thread` pins this run: true, false, or "auto" (a GPU/TPU backend and >= 2 usable cores;
+    on the CPU backend XLA's own compute threads would lose the pinned core)."""
+    import os
+
+    if setting != "auto":
+        return bool(setting)
+    return jax.default_backend() != "cpu" and len(os.sched_getaffinity(0)) >= 2
+
+
 def fill_packed(packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
                 reward_scale: float) -> np.ndarray:
     """One vector step as the buffer's rows (obs, action, reward, discount, next_obs) plus a keep-mask
@@ -612,6 +627,14 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     def lanes_done(rule) -> bool:
         return all(rule(s) for s in range(lanes))
 
+    import os
+
+    affinity = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")} if resolve_pin(
+        hc.pin_thread) else None
+    if affinity is not None:
+        pinned = pin_main_thread()
+        print(f"pin_thread: the loop's thread on core {pinned['main']}, JAX's threads on the other "
+              f"{len(pinned['others'])}", flush=True)
     interrupt = DeferredInterrupt().install()
     try:
         while env_steps < hc.total_env_steps:
@@ -722,6 +745,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         raise
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()
+        for tid, mask in (affinity or {}).items():  # the threads' cores as before the run
+            try:
+                os.sched_setaffinity(tid, mask)
+            except OSError:  # a thread that ended meanwhile
+                pass
         if writer is not None:
             writer.close()
         for e in (env, eval_env):  # after a terminal's Ctrl-C the async workers are gone: closing may fail

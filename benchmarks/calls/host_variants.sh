@@ -1,10 +1,9 @@
 #!/bin/bash
 # One device call (run from the repo root; carry .whl fetched with `wheels.sh --peers`), about 7-9 minutes:
 # issue 4's throughput benchmark (Pendulum-v1, UTD 1, one env, the whole learn-style loop, paper nets (a)),
-# ours in three variants side by side with sb3-contrib TQC and SBX TQC in the same run:
-#   default  the loop as shipped (the action's device-to-host copy queued right after the step's dispatch)
-#   nocopy   that copy asked for only at the fetch (the loop of session 11)
-#   pin      default, with the Python thread on a core of its own (host_loop.pin_main_thread)
+# ours in two variants side by side with sb3-contrib TQC and SBX TQC in the same run:
+#   default  the loop as shipped (since session 12: the Python thread pinned to a core of its own on GPUs)
+#   nopin    pin_thread=false (session 12 ran default = unpinned, nocopy and pin: pin was +30%)
 # Then, if time is left (before STOP_AFTER s), the same for the N = 2 x 2x256 nets (b), ours default only.
 # First (about 1 minute): host_callback_loop.py, the env stepped from inside one jitted scan through io_callback,
 # against the host loop's one call per env step, paper nets.
@@ -12,7 +11,7 @@ source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 timeout 150 python benchmarks/host_callback_loop.py --paper --ks 25,100 --steps 1500 > $OUT/logs/callback.log 2>&1
 echo "callback done at $SECONDS"; grep -v Warn $OUT/logs/callback.log | tail -8
-timeout 330 python benchmarks/host_loop_throughput.py --configs a --envs 0 --ours-variants default,nocopy,pin \
+timeout 330 python benchmarks/host_loop_throughput.py --configs a --envs 0 --ours-variants default,nopin \
   --warm 500 --steps 1500 --out $OUT/host_a > $OUT/logs/host_a.log 2>&1
 echo "a done at $SECONDS"; grep -v Warn $OUT/logs/host_a.log | tail -12
 if [ $SECONDS -lt ${STOP_AFTER:-380} ]; then
