@@ -678,3 +678,81 @@ def test_pin_thread_pins_during_the_run_and_restores_after(tmp_path, monkeypatch
     assert "pin_thread: the loop's thread on core" in capsys.readouterr().out
     assert os.sched_getaffinity(threading.get_native_id()) == before
     assert host_loop.resolve_pin("auto") is False  # this process's backend is the CPU
+
+
+def _run_outputs(run_dir):
+    from tqc_jax import load_policy
+
+    episodes = [(r["episode"], r["env_steps"], r["return"], r["length"])
+                for r in csv.DictReader((run_dir / "episodes.csv").open())]
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    return episodes, rows, np.asarray(load_policy(run_dir)(obs))
+
+
+@pytest.mark.parametrize("extra", [
+    (),
+    ("batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3", "utd=1.5"),
+    ("n_step=3", "max_episodes=30", "normalize_obs=true"),
+    ("num_seeds=2", "lane_hparams={gamma:[0.99,0.9]}", "utd=0.5"),
+], ids=["plain", "tqc_plus_schedule", "n_step_stop_rule", "lanes"])
+def test_scan_mode_runs_the_same_steps_as_step_by_step(tmp_path, extra):
+    """host_scan_steps=7 (7 vector steps per call, each env step called back from inside the program) against
+    one call per vector step, same seed: the same episodes, counters and metrics rows, the same final policy.
+    Chunks end early wherever step by step writes a row, checkpoints, stops or changes batch size."""
+    base = ("total_env_steps=300", "warmup_steps=40", "learning_starts=40", "eval_every=100", "checkpoint_every=150")
+    step_by_step = _run_outputs(run(_cfg(tmp_path, "steps", *base, *extra)))
+    scanned = _run_outputs(run(_cfg(tmp_path, "scan", *base, *extra, "host_scan_steps=7")))
+    assert scanned[0] == step_by_step[0] and len(scanned[0]) > 20
+    assert len(scanned[1]) == len(step_by_step[1]) >= 2
+    for a, b in zip(step_by_step[1], scanned[1]):
+        assert [a[k] for k in ("env_steps", "updates", "episodes", "batch_size")] == \
+               [b[k] for k in ("env_steps", "updates", "episodes", "batch_size")]
+        assert a.get("eval_return_mean") == b.get("eval_return_mean")
+        np.testing.assert_allclose(float(b["critic_loss"]), float(a["critic_loss"]), rtol=1e-4)
+    np.testing.assert_allclose(scanned[2], step_by_step[2], atol=1e-5)
+
+
+def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_path, monkeypatch):
+    import tqc_jax.host_loop as host_loop
+
+    built = {}
+    real = host_loop.make_host_trainer
+
+    def spy(*args, **kwargs):
+        built["trainer"] = real(*args, **kwargs)
+        return built["trainer"]
+
+    monkeypatch.setattr(host_loop, "make_host_trainer", spy)
+    import tqc_jax.run as run_mod
+
+    monkeypatch.setattr(run_mod, "make_host_trainer", spy, raising=False)
+    run(_cfg(tmp_path, "sched", "total_env_steps=200", "warmup_steps=20", "eval_every=1000", "checkpoint_every=1000",
+             "batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3",
+             "host_scan_steps=16"))
+    programs = built["trainer"].scan_programs()
+    assert sorted(programs) == [8, 16, 32] and set(programs.values()) == {1}
+
+    real_step = GymVectorEnv.step
+    from tqc_jax import load_policy
+    from tqc_jax.checkpoint import latest
+
+    kept = {}
+    for k in (0, 16):  # the same failure step by step and in scan mode: the same last checkpoint is kept
+        calls = {"n": 0}
+
+        def failing(self, action):
+            calls["n"] += 1
+            if calls["n"] == 30:
+                raise RuntimeError("the simulator broke at call 30")
+            return real_step(self, action)
+
+        monkeypatch.setattr(GymVectorEnv, "step", failing)
+        with pytest.raises(RuntimeError, match="the simulator broke at call 30"):
+            run(_cfg(tmp_path, f"broken{k}", "total_env_steps=200", "warmup_steps=20", "eval_every=1000",
+                     "checkpoint_every=10", f"host_scan_steps={k}"))
+        kept[k] = latest(tmp_path / f"broken{k}" / "checkpoints")[0]
+        assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / f"broken{k}")(np.zeros((1, 3), np.float32)))))
+    assert kept[16] == kept[0] > 0
+    with pytest.raises(ValueError, match="host_scan_steps=4 needs train_freq=1"):
+        host_loop.HostConfig(host_scan_steps=4, train_freq=2)

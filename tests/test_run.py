@@ -314,10 +314,11 @@ def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
     assert np.isfinite(float(rows[1]["critic_loss"]))
 
 
-@pytest.mark.parametrize("loop", ["on-device", "host", "host-async"])
+@pytest.mark.parametrize("loop", ["on-device", "host", "host-async", "host-scan"])
 def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(tmp_path, loop):
     """SIGINT (Ctrl-C) mid-run: the state reached is checkpointed, though no periodic checkpoint is due.
-    host-async: as a terminal's Ctrl-C, to the whole process group, async env workers included."""
+    host-async: as a terminal's Ctrl-C, to the whole process group, async env workers included.
+    host-scan: scan mode, where the signal lands while a chunk's env steps are called back from the program."""
     import signal
     import time
 
@@ -333,6 +334,8 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
     if loop == "host-async":
         args = [a for a in args if not a.startswith(("num_envs", "eval_envs"))]
         args += ["num_envs=2", "eval_envs=2", "env.vectorization=async"]
+    if loop == "host-scan":
+        args += ["host_scan_steps=50"]
     proc = subprocess.Popen([sys.executable, "-m", "tqc_jax.run", *args, f"run_dir={run_dir}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=loop == "host-async")

@@ -39,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.experimental import io_callback
+
 from tqc_jax import buffer
 from tqc_jax.agent import Agent, AgentState, Transition
 from tqc_jax.buffer import BufferState
@@ -72,6 +74,9 @@ class HostConfig:
     # the loop's Python thread on a core of its own during the run, JAX's threads on the others (pin_main_thread):
     # "auto" pins on GPU/TPU backends with >= 2 usable cores (+30% updates/s at one env on an H100, session 12)
     pin_thread: Any = "auto"
+    # scan mode: K > 0 runs K vector steps per jitted call, each env step asked of the host from inside the
+    # program (io_callback), instead of one call per vector step; the same steps, keys and results
+    host_scan_steps: int = 0
     # lanes with their own traced settings (HParams fields: gamma, tau, actor_lr, critic_lr, alpha_lr,
     # target_entropy, n_dropped_per_critic): name -> one value per lane, e.g. {"gamma": [0.99, 0.98]}
     lane_hparams: Any = None
@@ -86,7 +91,8 @@ class HostConfig:
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
-                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1), ("n_step", 1)):
+                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1), ("n_step", 1),
+                         ("host_scan_steps", 0)):
             _check_int(name, getattr(self, name), lo)
         for name in ("batch_size_start", "learning_starts"):
             value = getattr(self, name)
@@ -131,6 +137,10 @@ class HostConfig:
                         check_hparam(f"lane_hparams.{name}", name, v)
             object.__setattr__(self, "lane_hparams",
                                tuple((k, tuple(float(v) for v in items[k])) for k in sorted(items)))
+        if self.host_scan_steps > 0 and self.train_freq > 1:
+            raise ValueError(f"host_scan_steps={self.host_scan_steps} needs train_freq=1 (got {self.train_freq}): the "
+                             "scan computes every step's updates and keeps those due, so it would compute "
+                             f"{self.train_freq}x the updates; use one or the other")
         if self.buffer_capacity < self.num_envs:
             raise ValueError(f"buffer_capacity={self.buffer_capacity} is invalid: must be >= num_envs={self.num_envs}")
 
@@ -218,6 +228,10 @@ class HostTrainer(NamedTuple):
     store_programs: Callable[[], int] = lambda: 0  # programs compiled for the step without updates (1)
     evaluate: Callable | None = None  # (agent_state, stats, key) -> dict, set where the eval env is built
     eval_env: Any = None
+    # scan mode (host_scan_steps = K > 0): (carry, action, batch_size, callback) -> (carry, action, i ->
+    # StackedMetrics of step i, learned (K,)): K vector steps in ONE call, each env step asked of `callback`
+    scan: Callable | None = None
+    scan_programs: Callable[[], dict[int, int]] = lambda: {}  # batch size -> scan programs compiled (1 each)
 
 
 class StackedMetrics(Mapping):
@@ -396,6 +410,65 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         small, action = store_jit((buffer_state, stats, key), agent_state.actor_params, packed, random)
         return (agent_state, *small), action, {}
 
+    scan_fns: dict[int, Callable] = {}
+    scan_callback: list[Callable] = [lambda action: None]  # the running loop's host part, set by `scan`
+    num_rows = lanes * cfg.num_envs
+
+    def scan_one(carry, packed, learn_now, random, batch_size: int):
+        """One lane's vector step of the scan: the learning step's work, its update kept only where
+        `learn_now` (computed and dropped otherwise, as the on-device trainer does before learning starts)."""
+        agent_state, buffer_state, stats, key = carry
+        buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
+        updated, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
+        agent_state = jax.tree.map(lambda new, old: jnp.where(learn_now, new, old), updated, agent_state)
+        action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
+        layout, stacked = stack_metrics(metrics)
+        metric_layout[:] = [layout]
+        return (agent_state, buffer_state, stats, key), action, stacked
+
+    def make_scan(batch_size: int) -> Callable:
+        """`host_scan_steps` vector steps in one call. Each step hands the action to the host through an
+        ordered `io_callback`, which steps the envs and returns the step's packed rows and three flags:
+        active (0: a no-op step that changes nothing: the chunk ended early on the host), learn (this step's
+        updates are kept) and random (the next action is uniform). The keys are split as the step-by-step
+        loop splits them, so both modes follow the same random stream."""
+        packed_shape = jax.ShapeDtypeStruct((num_rows, row_size + 1), jnp.float32)
+        flags_shape = jax.ShapeDtypeStruct((3,), jnp.int32)
+
+        def host_part(action):
+            return scan_callback[0](action)
+
+        def body(c, _):
+            carry, action = c
+            packed, flags = io_callback(host_part, (packed_shape, flags_shape), action, ordered=True)
+            active, learn_now, random = flags[0] > 0, flags[1] > 0, flags[2] > 0
+            if lanes == 1:
+                new_carry, new_action, stacked = scan_one(carry, packed, learn_now, random, batch_size)
+            else:
+                new_carry, new_action, stacked = jax.vmap(
+                    lambda c_, p_: scan_one(c_, p_, learn_now, random, batch_size))(
+                        carry, packed.reshape((lanes, -1, packed.shape[-1])))
+                new_action = new_action.reshape((-1, new_action.shape[-1]))
+            # a no-op step leaves the key and the action as they were (the rows' mask is all 0 there and the
+            # update is dropped, so the buffer, the normaliser and the learner are unchanged already)
+            key = jnp.where(active, new_carry[3], carry[3])
+            return ((*new_carry[:3], key), jnp.where(active, new_action, action)), (stacked, learn_now & active)
+
+        def run_scan(carry, action):
+            (carry, action), (stacked, learned) = jax.lax.scan(body, (carry, action), None, length=cfg.host_scan_steps)
+            return carry, action, stacked, learned
+
+        return jax.jit(run_scan, donate_argnums=0)
+
+    def scan(carry, action, batch_size: int, callback: Callable):
+        """The chunk of `host_scan_steps` vector steps; `callback(action (rows, action_size) NumPy)` steps the
+        envs and returns (packed rows, flags (active, learn, random) int32)."""
+        if batch_size not in scan_fns:
+            scan_fns[batch_size] = make_scan(batch_size)
+        scan_callback[0] = callback
+        carry, action, stacked, learned = scan_fns[batch_size](carry, action)
+        return carry, action, (lambda i: StackedMetrics(metric_layout[0], stacked[i])), learned
+
     # `random` as one of two arrays already on the device: a Python bool argument is put on the device anew
     # by every call, a host-to-device transfer of its own beside the step's one (`packed`)
     flags = (jnp.asarray(False), jnp.asarray(True))
@@ -413,7 +486,9 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(step_fns),
                        compiled_programs=lambda: {b: f._cache_size() for b, f in step_fns.items()},
-                       store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size)
+                       store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size,
+                       scan=scan if cfg.host_scan_steps > 0 else None,
+                       scan_programs=lambda: {b: f._cache_size() for b, f in scan_fns.items()})
 
 
 # Queue the action's device→host copy right after the step is dispatched, so it starts the moment the step
@@ -582,7 +657,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     seeds = [hc.seed + s for s in range(lanes)]
     print(f"run_dir {run_dir}: host loop, {n} x {env.env_id}" + (f" in each of {lanes} lanes (seeds {seeds[0]}.."
           f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call"
-          + (f", one call per {hc.train_freq} vector steps" if hc.train_freq > 1 else "") + "), "
+          + (f", one call per {hc.train_freq} vector steps" if hc.train_freq > 1 else "")
+          + (f"; scan mode: {hc.host_scan_steps} vector steps per call" if hc.host_scan_steps else "") + "), "
           f"batch sizes {list(hc.batch_sizes)}"
           + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
@@ -635,33 +711,174 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         pinned = pin_main_thread()
         print(f"pin_thread: the loop's thread on core {pinned['main']}, JAX's threads on the other "
               f"{len(pinned['others'])}", flush=True)
+    def env_part(action: np.ndarray) -> tuple[dict, bool, int]:
+        """One vector step on the host: the envs, the step's rows into `packed`, the counters and the update
+        credit. Returns (the env step, whether this step learns, the batch size it learns at)."""
+        nonlocal env_steps, credit
+        t_a = time.perf_counter()
+        try:
+            step = env.step(action)
+        except Exception:
+            interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
+            raise
+        if nstep is None:
+            fill_packed(packed, obs, action, step, hc.reward_scale)
+        else:
+            nstep.fill(packed, obs, action, step, hc.reward_scale)
+        phase["t_env"] += time.perf_counter() - t_a
+        stored_per_lane = step["valid"].reshape(lanes, n).sum(axis=1)
+        lane_steps[:] += stored_per_lane
+        env_steps = int(lane_steps.min())
+        stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
+        batch_size = hc.batch_size_at(updates)
+        ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
+        if ready:
+            credit += hc.utd * stored
+        learn_now = ready and credit >= hc.updates_per_call
+        if learn_now:
+            credit -= hc.updates_per_call
+        return step, learn_now, batch_size
+
+    def record_episodes(step: dict) -> None:
+        """The step's finished training episodes into episodes.csv and the last-10 means; the obs moves on."""
+        nonlocal obs
+        ended = np.flatnonzero(step["terminated"] | step["truncated"])  # env order, as episode_returns
+        for i, r, length in zip(ended, step["episode_returns"], step["episode_lengths"]):
+            s = int(i) // n
+            lane_episodes[s] += 1
+            recent[s] = (recent[s] + [float(r)])[-10:]
+            _append_csv(episodes_path, {**({"seed": seeds[s]} if lanes > 1 else {}),
+                                        "episode": int(lane_episodes[s]), "env_steps": int(lane_steps[s]),
+                                        "return": float(r), "length": int(length),
+                                        "return_mean_last_10": float(np.mean(recent[s])),
+                                        "wall_s": time.time() - t0})
+        obs = step["next_obs"]
+
+    def stop_rule() -> bool:
+        return ((hc.max_episodes is not None and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes))
+                or (hc.solved_return is not None
+                    and lanes_done(lambda s: len(recent[s]) == 10 and np.mean(recent[s]) >= hc.solved_return)))
+
+    def log_due(stop: bool) -> bool:
+        return env_steps >= next_eval or env_steps >= next_checkpoint or env_steps >= hc.total_env_steps or stop
+
+    def log_point(stop: bool) -> None:
+        """The metrics row (evaluation, CSV, TensorBoard) and the checkpoint due after the last vector step."""
+        nonlocal phase, next_eval, next_checkpoint, last_eval, t_row
+        finished = env_steps >= hc.total_env_steps or stop
+        if lanes > 1:  # the mean over lanes
+            row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
+        else:
+            row = _scalars(metrics)
+        row = {**row, "env_steps": env_steps, "updates": updates,
+               "episodes": int(lane_episodes.sum()), "batch_size": hc.batch_size_at(updates),
+               "wall_s": time.time() - t0}
+        span = max(time.perf_counter() - t_row, 1e-9)
+        row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
+        phase = dict.fromkeys(phase, 0.0)
+        if lanes > 1:  # name the lanes where a loss went non-finite (the lanes' mean shows only that one did)
+            from tqc_jax.run import NonFiniteError
+
+            for k_ in [k_ for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q") if k_ in metrics]:
+                values = np.asarray(metrics[k_], np.float64).reshape(lanes, -1)
+                bad = [seeds[s] for s in range(lanes) if not np.all(np.isfinite(values[s]))]
+                if bad:
+                    raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
+                                         f"{bad}; the run stopped")
+        _check_finite(env_steps, row, obs)
+        agent_state, _, stats, _ = carry
+        if env_steps >= next_eval or finished:
+            results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
+                                eval_seed + s + env_steps) for s in range(lanes)]
+            row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
+            if lanes > 1:
+                row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
+            last_eval = row["eval_return_mean"]
+            next_eval = (env_steps // eval_every + 1) * eval_every
+        _append_csv(csv_path, row)
+        if writer is not None:
+            for k_, v in row.items():
+                if math.isfinite(v):
+                    writer.add_scalar(k_, v, env_steps)
+            writer.flush()
+        if env_steps >= next_checkpoint or finished:
+            save_state(run_dir / "checkpoints", *current_state(), cfg)
+            next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
+        if progress is not None:
+            progress.show(env_steps, last_eval, newline=True)
+        t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
+
+    def report_stop() -> None:
+        means = ", ".join(f"{np.mean(r_):.1f}" for r_ in recent)
+        print(f"stopped at {int(lane_episodes.sum())} episodes, {env_steps} env steps: "
+              + ("max_episodes reached" if hc.max_episodes is not None
+                 and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes)
+                 else f"mean of the last 10 episode returns {means} >= solved_return"), flush=True)
+
+    # scan mode: the host's part of each vector step, called from inside the jitted scan (io_callback)
+    chunk: dict = dict(batch_size=0, done=True, error=None, stop=False)
+    noop_rows, noop_flags = np.zeros_like(packed), np.zeros(3, np.int32)  # mask column 0: nothing is stored
+
+    def host_part(action_in) -> tuple[np.ndarray, np.ndarray]:
+        """One vector step for the scan: (the packed rows, flags (active, learn, random)). Once the chunk
+        is done (a metrics row or a checkpoint is due, a stop rule holds, the batch size would change, an
+        interrupt was asked for, or the host failed) every further step of the chunk is a no-op."""
+        nonlocal updates
+        if chunk["done"]:
+            return noop_rows, noop_flags
+        try:
+            if (interrupt.requested or env_steps >= hc.total_env_steps
+                    or hc.batch_size_at(updates) != chunk["batch_size"]):
+                chunk["done"] = True
+                return noop_rows, noop_flags
+            step, learn_now, _ = env_part(np.asarray(action_in, np.float32))
+            rows = packed.copy()
+            if learn_now:
+                updates += hc.updates_per_call
+            record_episodes(step)
+            if progress is not None and progress.due():
+                progress.show(env_steps, last_eval)
+            chunk["stop"] = stop_rule()
+            chunk["done"] = log_due(chunk["stop"])
+            return rows, np.array([1, int(learn_now), int(env_steps < hc.warmup_steps)], np.int32)
+        except BaseException as err:  # noqa: BLE001 - raised again after the chunk, where the state is whole
+            chunk["error"], chunk["done"] = err, True
+            return noop_rows, noop_flags
+
+    def run_scan_mode() -> None:
+        """Chunks of `host_scan_steps` vector steps, one call each, until the run ends; between chunks the
+        same metrics rows, evaluations, checkpoints and stop rules as step by step."""
+        nonlocal carry, metrics
+        action_dev = jnp.asarray(action)
+        while env_steps < hc.total_env_steps:
+            interrupt.check()  # between chunks, where the carry and the counters agree
+            chunk.update(batch_size=hc.batch_size_at(updates), done=False, error=None, stop=False)
+            env_before, t_b = phase["t_env"], time.perf_counter()
+            carry, action_dev, stacked_at, learned = trainer.scan(carry, action_dev, chunk["batch_size"], host_part)
+            t_c = time.perf_counter()
+            learned = np.asarray(learned)  # waits for the chunk: its host parts ran meanwhile
+            t_d, in_env = time.perf_counter(), phase["t_env"] - env_before
+            dispatch = min(t_c - t_b, max(t_d - t_b - in_env, 0.0))
+            phase["t_dispatch"] += dispatch
+            phase["t_wait"] += max(t_d - t_b - in_env - dispatch, 0.0)
+            if chunk["error"] is not None:
+                raise chunk["error"]
+            done = np.flatnonzero(learned)
+            if done.size:
+                metrics = stacked_at(int(done[-1]))  # the chunk's last learning step's, as step by step
+            if log_due(chunk["stop"]):
+                log_point(chunk["stop"])
+            if chunk["stop"]:
+                report_stop()
+                return
+
     interrupt = DeferredInterrupt().install()
     try:
-        while env_steps < hc.total_env_steps:
+        if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
+            run_scan_mode()
+        while trainer.scan is None and env_steps < hc.total_env_steps:
             interrupt.check()  # between vector steps, where the carry and the counters agree
-            t_a = time.perf_counter()
-            try:
-                step = env.step(action)
-            except Exception:
-                interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
-                raise
-            if nstep is None:
-                fill_packed(packed, obs, action, step, hc.reward_scale)
-            else:
-                nstep.fill(packed, obs, action, step, hc.reward_scale)
-            t_b = time.perf_counter()
-            phase["t_env"] += t_b - t_a
-            stored_per_lane = step["valid"].reshape(lanes, n).sum(axis=1)
-            lane_steps += stored_per_lane
-            env_steps = int(lane_steps.min())
-            stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
-            batch_size = hc.batch_size_at(updates)
-            ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
-            if ready:
-                credit += hc.utd * stored
-            learn_now = ready and credit >= hc.updates_per_call
-            if learn_now:
-                credit -= hc.updates_per_call
+            step, learn_now, batch_size = env_part(action)
             t_b = time.perf_counter()
             carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
                                                            batch_size)
@@ -671,74 +888,17 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             if learn_now:
                 updates += hc.updates_per_call
                 metrics = step_metrics
-            ended = np.flatnonzero(step["terminated"] | step["truncated"])  # env order, as episode_returns
-            for i, r, length in zip(ended, step["episode_returns"], step["episode_lengths"]):
-                s = int(i) // n
-                lane_episodes[s] += 1
-                recent[s] = (recent[s] + [float(r)])[-10:]
-                _append_csv(episodes_path, {**({"seed": seeds[s]} if lanes > 1 else {}),
-                                            "episode": int(lane_episodes[s]), "env_steps": int(lane_steps[s]),
-                                            "return": float(r), "length": int(length),
-                                            "return_mean_last_10": float(np.mean(recent[s])),
-                                            "wall_s": time.time() - t0})
-            obs = step["next_obs"]
+            record_episodes(step)
             t_b = time.perf_counter()
             action = np.asarray(action_dev)  # the one device→host transfer of the step
             phase["t_wait"] += time.perf_counter() - t_b
-            agent_state, buffer_state, stats, key = carry
             if progress is not None and progress.due():
                 progress.show(env_steps, last_eval)
-            stop = ((hc.max_episodes is not None and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes))
-                    or (hc.solved_return is not None
-                        and lanes_done(lambda s: len(recent[s]) == 10 and np.mean(recent[s]) >= hc.solved_return)))
-            finished = env_steps >= hc.total_env_steps or stop
-            if env_steps >= next_eval or env_steps >= next_checkpoint or finished:
-                if lanes > 1:  # the mean over lanes
-                    row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
-                else:
-                    row = _scalars(metrics)
-                row = {**row, "env_steps": env_steps, "updates": updates,
-                       "episodes": int(lane_episodes.sum()), "batch_size": hc.batch_size_at(updates),
-                       "wall_s": time.time() - t0}
-                span = max(time.perf_counter() - t_row, 1e-9)
-                row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
-                phase = dict.fromkeys(phase, 0.0)
-                if lanes > 1:  # name the lanes where a loss went non-finite (the lanes' mean shows only that one did)
-                    from tqc_jax.run import NonFiniteError
-
-                    for k_ in [k_ for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q") if k_ in metrics]:
-                        values = np.asarray(metrics[k_], np.float64).reshape(lanes, -1)
-                        bad = [seeds[s] for s in range(lanes) if not np.all(np.isfinite(values[s]))]
-                        if bad:
-                            raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
-                                                 f"{bad}; the run stopped")
-                _check_finite(env_steps, row, obs)
-                if env_steps >= next_eval or finished:
-                    results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
-                                        eval_seed + s + env_steps) for s in range(lanes)]
-                    row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
-                    if lanes > 1:
-                        row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
-                    last_eval = row["eval_return_mean"]
-                    next_eval = (env_steps // eval_every + 1) * eval_every
-                _append_csv(csv_path, row)
-                if writer is not None:
-                    for k_, v in row.items():
-                        if math.isfinite(v):
-                            writer.add_scalar(k_, v, env_steps)
-                    writer.flush()
-                if env_steps >= next_checkpoint or finished:
-                    save_state(run_dir / "checkpoints", *current_state(), cfg)
-                    next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
-                if progress is not None:
-                    progress.show(env_steps, last_eval, newline=True)
-                t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
+            stop = stop_rule()
+            if log_due(stop):
+                log_point(stop)
             if stop:
-                means = ", ".join(f"{np.mean(r_):.1f}" for r_ in recent)
-                print(f"stopped at {int(lane_episodes.sum())} episodes, {env_steps} env steps: "
-                      + ("max_episodes reached" if hc.max_episodes is not None
-                         and lanes_done(lambda s: lane_episodes[s] >= hc.max_episodes)
-                         else f"mean of the last 10 episode returns {means} >= solved_return"), flush=True)
+                report_stop()
                 break
     except KeyboardInterrupt:
         save_on_interrupt(run_dir, current_state, cfg)
