@@ -677,6 +677,11 @@ def test_pin_thread_pins_during_the_run_and_restores_after(tmp_path, monkeypatch
     assert seen and all(s == {cores[0]} for s in seen)
     assert "pin_thread: the loop's thread on core" in capsys.readouterr().out
     assert os.sched_getaffinity(threading.get_native_id()) == before
+    seen.clear()  # scan mode: the thread the program calls back on gets the loop's core too
+    run(_cfg(tmp_path, "pin_scan", "total_env_steps=40", "warmup_steps=40", "eval_every=1000",
+             "checkpoint_every=1000", "pin_thread=true", "host_scan_steps=8"))
+    assert seen and all(s == {cores[0]} for s in seen)
+    assert all(os.sched_getaffinity(int(t)) == before for t in os.listdir("/proc/self/task"))
     assert host_loop.resolve_pin("auto") is False  # this process's backend is the CPU
 
 

@@ -707,10 +707,12 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     affinity = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")} if resolve_pin(
         hc.pin_thread) else None
+    pinned = None
     if affinity is not None:
         pinned = pin_main_thread()
         print(f"pin_thread: the loop's thread on core {pinned['main']}, JAX's threads on the other "
               f"{len(pinned['others'])}", flush=True)
+
     def env_part(action: np.ndarray) -> tuple[dict, bool, int]:
         """One vector step on the host: the envs, the step's rows into `packed`, the counters and the update
         credit. Returns (the env step, whether this step learns, the batch size it learns at)."""
@@ -818,6 +820,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     # scan mode: the host's part of each vector step, called from inside the jitted scan (io_callback)
     chunk: dict = dict(batch_size=0, done=True, error=None, stop=False)
     noop_rows, noop_flags = np.zeros_like(packed), np.zeros(3, np.int32)  # mask column 0: nothing is stored
+    callback_threads: set[int] = set()
 
     def host_part(action_in) -> tuple[np.ndarray, np.ndarray]:
         """One vector step for the scan: (the packed rows, flags (active, learn, random)). Once the chunk
@@ -826,6 +829,14 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         nonlocal updates
         if chunk["done"]:
             return noop_rows, noop_flags
+        if pinned is not None and affinity is not None:  # the runtime thread calling back gets the loop's core,
+            import threading  # idle while the chunk runs; its own cores come back after the run
+
+            tid = threading.get_native_id()
+            if tid not in callback_threads:
+                callback_threads.add(tid)
+                affinity.setdefault(tid, os.sched_getaffinity(0))
+                os.sched_setaffinity(0, {pinned["main"]})
         try:
             if (interrupt.requested or env_steps >= hc.total_env_steps
                     or hc.batch_size_at(updates) != chunk["batch_size"]):
@@ -905,11 +916,15 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         raise
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()
-        for tid, mask in (affinity or {}).items():  # the threads' cores as before the run
-            try:
-                os.sched_setaffinity(tid, mask)
-            except OSError:  # a thread that ended meanwhile
-                pass
+        if affinity is not None:  # every thread's cores as before the run; one started meanwhile (it inherited
+            import threading  # its creator's pinned set) gets the loop thread's cores from before the run
+
+            main = affinity[threading.get_native_id()]
+            for tid in {*affinity, *(int(t) for t in os.listdir("/proc/self/task"))}:
+                try:
+                    os.sched_setaffinity(tid, affinity.get(tid, main))
+                except OSError:  # a thread that ended meanwhile
+                    pass
         if writer is not None:
             writer.close()
         for e in (env, eval_env):  # after a terminal's Ctrl-C the async workers are gone: closing may fail
