@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
 # ours at one env in variants, run side by side (--ours-variants): extra overrides, and module switches set in
 # child_ours. "default" is the loop as shipped.
 OURS_VARIANTS: dict[str, tuple[str, ...]] = {"default": (), "nocopy": (), "nopin": ("pin_thread=false",),
@@ -151,7 +152,10 @@ def main(argv: list[str]) -> None:
         var = f"_{variant}" if variant != "default" else ""
         import jax
 
-        result.update(device=str(jax.devices()[0].device_kind), date=time.strftime("%Y-%m-%d"), warm=a.warm)
+        from source_hash import source_hash
+
+        result.update(device=str(jax.devices()[0].device_kind), date=time.strftime("%Y-%m-%d"), warm=a.warm,
+                      source_hash=source_hash(ROOT))
         (a.out / f"host_{lib}_{cfg}_{n}_{lanes}{tf}{var}.json").write_text(json.dumps(result, indent=1))
         return
     jobs = []

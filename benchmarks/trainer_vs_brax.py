@@ -85,6 +85,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "C": dict(train=dict(num_envs=512, unroll_length=1, updates_per_step=32, batch_size=2048,
                          warmup_steps=16384, learning_starts=16384),
               algo=dict(n_critics=2, critic_hidden=(256, 256), actor_lr=6e-4, critic_lr=6e-4, alpha_lr=6e-4)),
+    # C with LayerNorm critics and 3-step returns (configs/env/ant.yaml since session 12)
+    "E": dict(train=dict(num_envs=512, unroll_length=1, updates_per_step=32, batch_size=2048,
+                         warmup_steps=16384, learning_starts=16384, n_step=3),
+              algo=dict(n_critics=2, critic_hidden=(256, 256), actor_lr=6e-4, critic_lr=6e-4, alpha_lr=6e-4,
+                        critic_layer_norm=True)),
     # the paper's critics (N=5, 3x512) in the loop of A
     "D": dict(train=dict(num_envs=128, unroll_length=1, updates_per_step=64, batch_size=512,
                          warmup_steps=8192, learning_starts=8192),
@@ -114,6 +119,8 @@ def _device() -> str:
 
 
 def _git_commit() -> str:
+    """HEAD of the checkout it runs in. On the device machine that can be stale git metadata (session 12's
+    JSONs named a commit two behind the tree), so results also carry `source_hash`, which is the tree's own."""
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
                               text=True, check=True).stdout.strip()
@@ -468,7 +475,10 @@ def _child_main(argv: list[str]) -> None:
     except Exception:
         traceback.print_exc()
         raise SystemExit(1)
-    result.update(device=_device(), versions=_versions(), commit=_git_commit(), date=time.strftime("%Y-%m-%d"))
+    from source_hash import source_hash
+
+    result.update(device=_device(), versions=_versions(), commit=_git_commit(), source_hash=source_hash(ROOT),
+                  date=time.strftime("%Y-%m-%d"))
     name = result["name"] if a.kind != "ours" else (a.name or a.what.replace(":", "_"))
     result["file"] = name
     (a.out / f"{name}.json").write_text(json.dumps(result, indent=1))

@@ -257,7 +257,7 @@ def test_a_buffer_too_big_for_host_memory_is_refused_on_cpu(tmp_path):
         run(tiny_cfg(tmp_path / "run", "buffer_capacity=100000000000"))
 
 
-@pytest.mark.parametrize("env_name, preset", [("ant", "C"), ("humanoid", "C"), ("hopper", "B")])
+@pytest.mark.parametrize("env_name, preset", [("ant", "E"), ("humanoid", "C"), ("hopper", "B")])
 def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
     """configs/env/<env>.yaml says it is a preset of benchmarks/trainer_vs_brax.py: they must not drift apart."""
     import importlib.util
@@ -444,3 +444,25 @@ def test_metrics_log_waits_for_the_compile_rather_than_queue_without_bound(tmp_p
     log.add({"env_steps": 3}, args)  # the third waiting evaluation: waits for the program, then writes all
     assert not log.pending
     assert [r["eval_return_mean"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["2.0"] * 3
+
+
+def test_source_hash_names_the_code_by_content(tmp_path):
+    """benchmarks/source_hash.py: the same files give the same hash, any change to a .py or .yaml file a new
+    one; bytecode and other files do not count."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("source_hash", REPO / "benchmarks" / "source_hash.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for d in mod.SOURCE_DIRS:
+        (tmp_path / d).mkdir()
+    (tmp_path / "tqc_jax" / "a.py").write_text("x = 1\n")
+    (tmp_path / "configs" / "c.yaml").write_text("k: 1\n")
+    first = mod.source_hash(tmp_path)
+    assert len(first) == 12 and mod.source_hash(tmp_path) == first
+    (tmp_path / "tqc_jax" / "__pycache__").mkdir()
+    (tmp_path / "tqc_jax" / "__pycache__" / "a.cpython-311.pyc").write_bytes(b"\0\1")
+    (tmp_path / "benchmarks" / "notes.md").write_text("not code\n")
+    assert mod.source_hash(tmp_path) == first
+    (tmp_path / "configs" / "c.yaml").write_text("k: 2\n")
+    assert mod.source_hash(tmp_path) != first

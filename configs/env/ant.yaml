@@ -5,7 +5,8 @@
 # N = 2 critics 2x256 (not the paper's 5 x 3x512); d = 2 per critic as the paper's ant.
 # Since session 12, C with LayerNorm critics and 3-step returns (H100, warm cache, best by 60 s): LayerNorm
 # alone 5,434-5,990 over 3 seeds; with n_step 3, 6,481 (warm) and 5,520 (cold) over 2 seeds, and faster per
-# env step in both (BENCHMARKS.md, session 12). algo.critic_layer_norm=false n_step=1 gives preset C back.
+# env step in both (BENCHMARKS.md, session 12): preset E of benchmarks/trainer_vs_brax.py.
+# algo.critic_layer_norm=false n_step=1 gives preset C back.
 env:
   name: ant
   episode_length: 1000
