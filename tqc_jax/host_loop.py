@@ -26,6 +26,14 @@ following the lanes' mean stored transitions (a lane's own count differs only by
 and the batch-size schedule and warm-up follow the slowest lane's env steps.
 `lane_hparams` gives lanes their own traced settings (gamma, tau, learning rates, target entropy,
 atoms dropped): a hyper-parameter search over those in the same one process.
+
+Scan mode (`host_scan_steps` = K > 0): at one or a few envs the host's cost of one jitted call per vector
+step sets the pace, not the device. Scan mode runs K vector steps in ONE call: a `lax.scan` whose body asks
+the host for the env step through an ordered `io_callback` (the host part: env step, rows, counters, update
+credit, episodes; it returns the rows and flags active / learn / random) and then does on the device what a
+step does (store, update where due, act on the updated actor). The keys split as step by step, so both
+modes run the same steps; a chunk ends early (its further steps no-ops) wherever step by step would write a
+metrics row, evaluate, checkpoint, stop, change batch size or honour an interrupt.
 """
 
 from __future__ import annotations
