@@ -136,7 +136,7 @@ def main(argv: list[str]) -> None:
                    help="every library: updates in calls of this many every this many env steps (SB3's train_freq "
                         "= gradient_steps; ours: train_freq); default 1, an update every step")
     p.add_argument("--ours-variants", default="default",
-                   help="ours: each 1-env run in these variants, comma-separated, side by side: "
+                   help="ours: each run (1 env, and --envs envs) in these variants, comma-separated, side by side: "
                         + "; ".join(f"{k}: {v}" for k, v in OURS_VARIANT_HELP.items()))
     p.add_argument("--quick", action="store_true")
     p.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
@@ -163,8 +163,8 @@ def main(argv: list[str]) -> None:
         for cfg in a.configs.split(","):
             for variant in (a.ours_variants.split(",") if lib == "ours" else ["default"]):
                 jobs.append((lib, cfg, 1, 1, variant))
-            if lib == "ours" and a.envs:
-                jobs.append((lib, cfg, a.envs, 1, "default"))
+                if lib == "ours" and a.envs:  # the run at --envs envs, in each variant too
+                    jobs.append((lib, cfg, a.envs, 1, variant))
             if lib == "ours" and a.lanes > 1:
                 jobs.append((lib, cfg, 1, a.lanes, "default"))
     results = []
