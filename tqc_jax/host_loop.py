@@ -46,7 +46,6 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from jax.experimental import io_callback
 
 from tqc_jax import buffer
