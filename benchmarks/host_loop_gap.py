@@ -68,18 +68,13 @@ def main() -> None:
     agent = make_agent(a.paper)
     buf = filled_buffer(100_000, OBS, 1, 0)
     trainer, carry, packed = host_step_setup(agent, 1, 256, buf)
-    if a.pin_main:
-        import threading
+    if a.pin_main:  # the host loop's own pinning (pin_thread), once JAX's client and threads are up
+        from tqc_jax.host_loop import pin_main_thread
 
-        cores = sorted(os.sched_getaffinity(0))
-        if len(cores) < 2:
-            raise SystemExit(f"--pin-main needs at least 2 usable cores, this process has {len(cores)}")
-        me = threading.get_native_id()
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
-            try:
-                os.sched_setaffinity(tid, {cores[0]} if tid == me else set(cores[1:]))
-            except OSError:  # a thread that ended meanwhile
-                pass
+        try:
+            pin_main_thread()
+        except ValueError as err:
+            raise SystemExit(f"--pin-main: {err}")
     env = GymVectorEnv("Pendulum-v1", 1)
     obs = env.reset(seed=0)
     gap = a.gap_ms / 1e3

@@ -91,7 +91,8 @@ def _cfg(tmp_path, name, *extra):
         return compose("config", overrides=base + list(extra))
 
 
-def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tmp_path, monkeypatch):
+def _capture_trainer(monkeypatch) -> dict:
+    """The HostTrainer the next `run` builds, as built["trainer"] once built."""
     import tqc_jax.host_loop as host_loop
 
     built = {}
@@ -102,6 +103,11 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
         return built["trainer"]
 
     monkeypatch.setattr("tqc_jax.run.make_host_trainer", spy)
+    return built
+
+
+def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tmp_path, monkeypatch):
+    built = _capture_trainer(monkeypatch)
     Scripted.applied = []
     cfg = _cfg(tmp_path, "plus", "algo=tqc_plus", "total_env_steps=400", "warmup_steps=200",
                "batch_size_start=8", "batch_size=32", "batch_growth_updates=300", "batch_size_steps=3", "utd=2.0",
@@ -721,17 +727,7 @@ def test_scan_mode_runs_the_same_steps_as_step_by_step(tmp_path, extra):
 def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_path, monkeypatch):
     import tqc_jax.host_loop as host_loop
 
-    built = {}
-    real = host_loop.make_host_trainer
-
-    def spy(*args, **kwargs):
-        built["trainer"] = real(*args, **kwargs)
-        return built["trainer"]
-
-    monkeypatch.setattr(host_loop, "make_host_trainer", spy)
-    import tqc_jax.run as run_mod
-
-    monkeypatch.setattr(run_mod, "make_host_trainer", spy, raising=False)
+    built = _capture_trainer(monkeypatch)
     run(_cfg(tmp_path, "sched", "total_env_steps=200", "warmup_steps=20", "eval_every=1000", "checkpoint_every=1000",
              "batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3",
              "host_scan_steps=16"))

@@ -385,6 +385,22 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 
         return over_lanes
 
+    def learning_step(carry, packed, random, batch_size: int, learn_now=None):
+        """One lane's vector step with `k` updates: store the rows, update, act on the updated actor. With
+        `learn_now` (scan mode, a traced flag) the update is kept only where it holds (computed and dropped
+        otherwise, as the on-device trainer does before learning starts)."""
+        agent_state, buffer_state, stats, key = carry
+        buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
+        updated, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
+        if learn_now is None:
+            agent_state = updated
+        else:
+            agent_state = jax.tree.map(lambda new, old: jnp.where(learn_now, new, old), updated, agent_state)
+        action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
+        layout, stacked = stack_metrics(metrics)
+        metric_layout[:] = [layout]
+        return (agent_state, buffer_state, stats, key), action, stacked
+
     def make_step(batch_size: int) -> Callable:
         """The step with `k` updates at `batch_size`. Whether a step learns is known on the host, so it
         picks the program and the step holds no `lax.cond`: where XLA does not put a conditional into a
@@ -393,13 +409,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 
         def step_one(carry, packed, random):
             """carry (agent, buffer, stats, key): all of it donated and updated."""
-            agent_state, buffer_state, stats, key = carry
-            buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
-            agent_state, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
-            action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
-            layout, stacked = stack_metrics(metrics)
-            metric_layout[:] = [layout]
-            return (agent_state, buffer_state, stats, key), action, stacked
+            return learning_step(carry, packed, random, batch_size)
 
         return jax.jit(per_lane(step_one, 1), donate_argnums=0)
 
@@ -421,18 +431,6 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     scan_callback: list[Callable] = [lambda action: None]  # the running loop's host part, set by `scan`
     num_rows = lanes * cfg.num_envs
 
-    def scan_one(carry, packed, learn_now, random, batch_size: int):
-        """One lane's vector step of the scan: the learning step's work, its update kept only where
-        `learn_now` (computed and dropped otherwise, as the on-device trainer does before learning starts)."""
-        agent_state, buffer_state, stats, key = carry
-        buffer_state, stats, new_obs, (key, learn_key, act_key) = store(buffer_state, stats, key, packed)
-        updated, metrics = learn(agent_state, buffer_state, stats, learn_key, batch_size)
-        agent_state = jax.tree.map(lambda new, old: jnp.where(learn_now, new, old), updated, agent_state)
-        action = act_one(agent_state.actor_params, stats, new_obs, act_key, random)
-        layout, stacked = stack_metrics(metrics)
-        metric_layout[:] = [layout]
-        return (agent_state, buffer_state, stats, key), action, stacked
-
     def make_scan(batch_size: int) -> Callable:
         """`host_scan_steps` vector steps in one call. Each step hands the action to the host through an
         ordered `io_callback`, which steps the envs and returns the step's packed rows and three flags:
@@ -450,10 +448,10 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             packed, flags = io_callback(host_part, (packed_shape, flags_shape), action, ordered=True)
             active, learn_now, random = flags[0] > 0, flags[1] > 0, flags[2] > 0
             if lanes == 1:
-                new_carry, new_action, stacked = scan_one(carry, packed, learn_now, random, batch_size)
+                new_carry, new_action, stacked = learning_step(carry, packed, random, batch_size, learn_now)
             else:
                 new_carry, new_action, stacked = jax.vmap(
-                    lambda c_, p_: scan_one(c_, p_, learn_now, random, batch_size))(
+                    lambda c_, p_: learning_step(c_, p_, random, batch_size, learn_now))(
                         carry, packed.reshape((lanes, -1, packed.shape[-1])))
                 new_action = new_action.reshape((-1, new_action.shape[-1]))
             # a no-op step leaves the key and the action as they were (the rows' mask is all 0 there and the
@@ -474,7 +472,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
             scan_fns[batch_size] = make_scan(batch_size)
         scan_callback[0] = callback
         carry, action, stacked, learned = scan_fns[batch_size](carry, action)
-        return carry, action, (lambda i: StackedMetrics(metric_layout[0], stacked[i])), learned
+        return carry, action, lambda i: StackedMetrics(metric_layout[0], stacked[i]), learned
 
     # `random` as one of two arrays already on the device: a Python bool argument is put on the device anew
     # by every call, a host-to-device transfer of its own beside the step's one (`packed`)
@@ -711,6 +709,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         return all(rule(s) for s in range(lanes))
 
     import os
+    import threading
 
     affinity = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")} if resolve_pin(
         hc.pin_thread) else None
@@ -836,10 +835,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         nonlocal updates
         if chunk["done"]:
             return noop_rows, noop_flags
-        if pinned is not None and affinity is not None:  # the runtime thread calling back gets the loop's core,
-            import threading  # idle while the chunk runs; its own cores come back after the run
-
-            tid = threading.get_native_id()
+        if pinned is not None:  # the runtime thread calling back gets the loop's core, idle while the chunk
+            tid = threading.get_native_id()  # runs; its own cores come back after the run
             if tid not in callback_threads:
                 callback_threads.add(tid)
                 affinity.setdefault(tid, os.sched_getaffinity(0))
@@ -875,10 +872,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             carry, action_dev, stacked_at, learned = trainer.scan(carry, action_dev, chunk["batch_size"], host_part)
             t_c = time.perf_counter()
             learned = np.asarray(learned)  # waits for the chunk: its host parts ran meanwhile
-            t_d, in_env = time.perf_counter(), phase["t_env"] - env_before
-            dispatch = min(t_c - t_b, max(t_d - t_b - in_env, 0.0))
+            outside_env = max(time.perf_counter() - t_b - (phase["t_env"] - env_before), 0.0)
+            dispatch = min(t_c - t_b, outside_env)  # on the CPU backend the chunk runs inside the call
             phase["t_dispatch"] += dispatch
-            phase["t_wait"] += max(t_d - t_b - in_env - dispatch, 0.0)
+            phase["t_wait"] += outside_env - dispatch
             if chunk["error"] is not None:
                 raise chunk["error"]
             done = np.flatnonzero(learned)
@@ -890,11 +887,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 report_stop()
                 return
 
-    interrupt = DeferredInterrupt().install()
-    try:
-        if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
-            run_scan_mode()
-        while trainer.scan is None and env_steps < hc.total_env_steps:
+    def run_step_mode() -> None:
+        """One jitted call per vector step until the run ends."""
+        nonlocal carry, updates, metrics, action
+        while env_steps < hc.total_env_steps:
             interrupt.check()  # between vector steps, where the carry and the counters agree
             step, learn_now, batch_size = env_part(action)
             t_b = time.perf_counter()
@@ -917,15 +913,21 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 log_point(stop)
             if stop:
                 report_stop()
-                break
+                return
+
+    interrupt = DeferredInterrupt().install()
+    try:
+        if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
+            run_scan_mode()
+        else:
+            run_step_mode()
     except KeyboardInterrupt:
         save_on_interrupt(run_dir, current_state, cfg)
         raise
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()
         if affinity is not None:  # every thread's cores as before the run; one started meanwhile (it inherited
-            import threading  # its creator's pinned set) gets the loop thread's cores from before the run
-
+            # its creator's pinned set) gets the loop thread's cores from before the run
             main = affinity[threading.get_native_id()]
             for tid in {*affinity, *(int(t) for t in os.listdir("/proc/self/task"))}:
                 try:
