@@ -42,7 +42,35 @@ def _gymnasium():
         import gymnasium
     except ImportError as err:
         raise ImportError(f"gymnasium environments need gymnasium: pip install -e '.[train]' ({err})") from err
+    _box2d_without_pygame()
     return gymnasium
+
+
+def _box2d_without_pygame() -> None:
+    """Let BipedalWalker and LunarLander build where pygame is missing (a headless server, a wheel set without it).
+
+    gymnasium 1.4's `gymnasium.envs.box2d/__init__.py` imports `car_racing`, which raises at import when pygame is
+    absent, so `gymnasium.make("BipedalWalker-v3")` fails although the walker itself needs pygame only to render.
+    Where that import fails for pygame, the package is registered without running its `__init__`: the entry points
+    (`gymnasium.envs.box2d.bipedal_walker:...`) then import their own modules, and rendering still asks for pygame.
+    """
+    import importlib
+    import importlib.util
+    import sys
+
+    name = "gymnasium.envs.box2d"
+    if name in sys.modules:
+        return
+    try:
+        importlib.import_module(name)
+        return
+    except Exception as err:  # ImportError, or gymnasium's DependencyNotInstalled (not an ImportError)
+        if "pygame" not in str(err):
+            return  # Box2D itself is missing: gymnasium.make says so when a box2d id is asked for
+    spec = importlib.util.find_spec(name)
+    if spec is None:
+        return
+    sys.modules[name] = importlib.util.module_from_spec(spec)
 
 
 def resolve(name: str, id: str | None = None, **kwargs: Any) -> tuple[str, dict[str, Any]]:

@@ -225,6 +225,35 @@ def test_presets_async_vectorization_and_clear_errors():
         envs.make("bipedal_walker", 2)
 
 
+def test_box2d_walkers_build_without_pygame():
+    """gymnasium 1.4's box2d package imports car_racing, which raises without pygame (the device's wheel set has
+    none): BipedalWalker, both variants, must still build and step; only rendering needs pygame. A fresh process
+    with pygame blocked, as on a machine without it."""
+    code = (
+        "import sys; sys.modules['pygame'] = None\n"
+        "import numpy as np\n"
+        "import gymnasium as gym\n"
+        "from envs.gym_envs import make_gym\n"
+        "for name in ('bipedal_walker', 'bipedal_walker_hardcore'):\n"
+        "    env = make_gym(name, 2)\n"
+        "    obs = env.reset(seed=0)\n"
+        "    step = env.step(np.zeros((2, 4)))\n"
+        "    print(name, obs.shape, bool(step['valid'].all()), bool(np.isfinite(step['reward']).all()))\n"
+        "    env.close()\n"
+        "print('hardcore terrain', gym.make('BipedalWalker-v3', hardcore=True).unwrapped.hardcore)\n"
+        "try:\n"
+        "    import gymnasium.envs.box2d.car_racing\n"
+        "except Exception as err:\n"
+        "    print('pygame blocked:', type(err).__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert lines == ["bipedal_walker (2, 24) True True", "bipedal_walker_hardcore (2, 24) True True",
+                     "hardcore terrain True", "pygame blocked: DependencyNotInstalled"], out.stdout
+
+
 def test_train_freq_runs_all_its_updates_in_one_call_every_n_vector_steps(tmp_path, monkeypatch):
     """SB3's train_freq: with 2 envs, utd 1 and train_freq 4, calls of 8 updates, one whenever 8 more transitions
     are owed (every 4 vector steps, later where reset steps store fewer), none in between: the schedule

@@ -4,18 +4,20 @@
 #   bw_n3:    easy, 5 seeds as lanes of one process, algo=tqc_plus with 3-step returns, in scan mode
 #             (host_scan_steps=100: the env step called back from inside the jitted scan, one call per 100 vector
 #             steps instead of one per step);
-#   hardcore: 2 seeds as lanes, 16 envs each, the same settings (ONE shared set, as the source), scan mode.
+#   hardcore: 2 seeds as lanes, 16 envs each, the same settings (ONE shared set, as the source), step by step
+#             (HK=0; session 13 measured scan mode slower than step by step at 16 envs: 590 against 785 updates/s).
 # The two processes share the GPU, so their wall-clock figures are not speeds; episodes and env steps are.
 # Results come back as bw.tgz (episodes.csv per process, the report tables). LIMIT = the seconds the call may take.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 L=${LIMIT:-590}
 BB=$((L - SECONDS - 45)); echo "budget $BB s"
-X="buffer_capacity=200000;checkpoint_buffer=false;n_step=3;host_scan_steps=${K:-100}"
+X0="buffer_capacity=200000;checkpoint_buffer=false;n_step=3"
+X="$X0;host_scan_steps=${K:-100}"; XH="$X0;host_scan_steps=${HK:-0}"
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
 python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
-  --out $OUT/hardcore --extra "$X" > $OUT/logs/hardcore.log 2>&1 &
+  --out $OUT/hardcore --extra "$XH" > $OUT/logs/hardcore.log 2>&1 &
 wait
 for d in bw_n3 hardcore; do echo "== $d"; python benchmarks/bipedal_walker.py report $OUT/$d 2>&1 | tail -12; done
 pack bw.tgz logs bw_n3 hardcore
