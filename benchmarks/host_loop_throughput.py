@@ -31,11 +31,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 # ours at one env in variants, run side by side (--ours-variants): extra overrides, and module switches set in
 # child_ours. "default" is the loop as shipped.
 OURS_VARIANTS: dict[str, tuple[str, ...]] = {"default": (), "nocopy": (), "nopin": ("pin_thread=false",),
-                                              "scan": ("host_scan_steps=100",)}
+                                              "scan": ("host_scan_steps=100",), "step": ("host_scan_steps=0",)}
 OURS_VARIANT_HELP = {"default": "the loop as shipped",
                      "nocopy": "the action's device-to-host copy asked for only at the fetch (host_loop.ASYNC_ACTION_COPY off)",
                      "nopin": "pin_thread=false: the Python thread not pinned (pinned by default on GPUs since session 12)",
-                     "scan": "host_scan_steps=100: 100 vector steps per call, each env step called back from the program"}
+                     "scan": "host_scan_steps=100: 100 vector steps per call, each env step called back from the program",
+                     "step": "host_scan_steps=0: one call per vector step (the GPU default at one env was this until session 13)"}
 CONFIGS = {
     "a": dict(n_critics=5, critic_hidden=[512, 512, 512]),
     "b": dict(n_critics=2, critic_hidden=[256, 256]),

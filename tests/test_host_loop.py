@@ -786,3 +786,20 @@ def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_p
     assert kept[16] == kept[0] > 0
     with pytest.raises(ValueError, match="host_scan_steps=4 needs train_freq=1"):
         host_loop.HostConfig(host_scan_steps=4, train_freq=2)
+
+
+def test_host_scan_steps_auto_picks_scan_mode_only_where_it_was_measured_faster(monkeypatch):
+    """auto: 100 steps a call on a GPU/TPU backend at one env, one lane and train_freq 1; step by step (0) at
+    more envs or lanes, with train_freq > 1, and on the CPU backend; an integer is kept as given."""
+    from tqc_jax import host_loop
+
+    assert host_loop.HostConfig().host_scan_steps == 0  # this suite runs on the CPU backend
+    monkeypatch.setattr(host_loop.jax, "default_backend", lambda: "gpu")
+    assert host_loop.HostConfig().host_scan_steps == host_loop.AUTO_SCAN_STEPS == 100
+    assert host_loop.HostConfig(num_envs=16).host_scan_steps == 0
+    assert host_loop.HostConfig(num_seeds=2).host_scan_steps == 0
+    assert host_loop.HostConfig(train_freq=4).host_scan_steps == 0  # scan mode would refuse train_freq 4
+    assert host_loop.HostConfig(host_scan_steps=0).host_scan_steps == 0
+    assert host_loop.HostConfig(num_envs=16, host_scan_steps=8).host_scan_steps == 8
+    with pytest.raises(ValueError, match="host_scan_steps='always' is invalid: must be auto or an integer >= 0"):
+        host_loop.HostConfig(host_scan_steps="always")

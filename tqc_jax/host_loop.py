@@ -82,8 +82,10 @@ class HostConfig:
     # "auto" pins on GPU/TPU backends with >= 2 usable cores (+30% updates/s at one env on an H100, session 12)
     pin_thread: Any = "auto"
     # scan mode: K > 0 runs K vector steps per jitted call, each env step asked of the host from inside the
-    # program (io_callback), instead of one call per vector step; the same steps, keys and results
-    host_scan_steps: int = 0
+    # program (io_callback), instead of one call per vector step; the same steps, keys and results. "auto"
+    # (resolve_scan_steps): 100 on a GPU/TPU backend with one env and one lane and train_freq 1, else 0 (session
+    # 13, H200: 634 against 430 updates/s at one env, but 590 against 785 at 16 envs)
+    host_scan_steps: Any = "auto"
     # lanes with their own traced settings (HParams fields: gamma, tau, actor_lr, critic_lr, alpha_lr,
     # target_entropy, n_dropped_per_critic): name -> one value per lane, e.g. {"gamma": [0.99, 0.98]}
     lane_hparams: Any = None
@@ -96,6 +98,11 @@ class HostConfig:
                                                or not isinstance(self.solved_return, (int, float))
                                                or not math.isfinite(self.solved_return)):
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
+        if self.host_scan_steps == "auto":
+            object.__setattr__(self, "host_scan_steps",
+                               resolve_scan_steps(self.num_envs, self.num_seeds, self.train_freq))
+        elif isinstance(self.host_scan_steps, str):
+            raise ValueError(f"host_scan_steps={self.host_scan_steps!r} is invalid: must be auto or an integer >= 0")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
                          ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1), ("n_step", 1),
@@ -519,6 +526,19 @@ def pin_main_thread() -> dict:
         except OSError:  # a thread that ended meanwhile
             pass
     return {"main": cores[0], "others": cores[1:]}
+
+
+AUTO_SCAN_STEPS = 100  # the vector steps of one scan-mode call that host_scan_steps=auto picks
+
+
+def resolve_scan_steps(num_envs: int, num_seeds: int, train_freq: int) -> int:
+    """`host_scan_steps=auto`: scan mode (AUTO_SCAN_STEPS steps a call) where it was measured faster, a GPU/TPU
+    backend at one env and one lane with train_freq 1 (the loop's per-call host cost sets the pace there);
+    otherwise step by step. On the CPU backend XLA runs the scan's callbacks inside the call and scan mode is
+    slower; at 16 envs step by step overlaps the envs' step with the device's work and is faster."""
+    if jax.default_backend() == "cpu" or (num_envs, num_seeds, train_freq) != (1, 1, 1):
+        return 0
+    return AUTO_SCAN_STEPS
 
 
 def resolve_pin(setting: Any) -> bool:

@@ -1,13 +1,13 @@
 #!/bin/bash
 # One device call (run from the repo root; carry .whl fetched with `wheels.sh --peers`), about 3.5 minutes:
 # issue 4's throughput benchmark at (a) (paper nets, Pendulum-v1, UTD 1, one env, the whole learn-style loop),
-# ours step by step (default: pinned thread) and in scan mode (host_scan_steps=100: the env step called back
+# ours step by step (host_scan_steps=0, pinned thread) and in scan mode (host_scan_steps=100: the env step called back
 # from inside one jitted scan of 100 vector steps), beside sb3-contrib TQC and SBX TQC in the same run.
 # ENVS=16 adds ours at 16 envs in both modes (the issue's env-steps/s figure; about 1 more minute).
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 timeout ${LIMIT:-250} python benchmarks/host_loop_throughput.py --configs ${CONFIGS:-a} --envs ${ENVS:-0} \
-  --ours-variants default,scan --warm 500 --steps 1500 --out $OUT/host > $OUT/logs/host.log 2>&1
+  --ours-variants step,scan --warm 500 --steps 1500 --out $OUT/host > $OUT/logs/host.log 2>&1
 echo "done at $SECONDS"; grep -v Warn $OUT/logs/host.log | tail -12
 pack results.tgz logs host
 echo "end $SECONDS"
