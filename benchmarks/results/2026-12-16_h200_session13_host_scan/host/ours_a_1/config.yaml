@@ -1,0 +1,61 @@
+seed: 0
+run_dir: /root/out/host/ours_a_1
+resume: null
+eval_every: 500
+eval_envs: 1
+checkpoint_every: 20000
+checkpoint_buffer: true
+progress: false
+compilation_cache: ~/.cache/tqc_jax/xla
+total_env_steps: 2000
+num_envs: 1
+unroll_length: 1
+updates_per_step: 1.0
+batch_size: 256
+buffer_capacity: 1000000
+warmup_steps: 256
+learning_starts: 256
+normalize_obs: false
+reward_scale: 1.0
+scan_unroll: 4
+n_step: 1
+utd: 1.0
+train_freq: 1
+batch_size_start: null
+batch_growth_updates: 0
+batch_size_steps: 4
+max_episodes: null
+solved_return: null
+num_seeds: 1
+lane_hparams: null
+pin_thread: auto
+host_scan_steps: 0
+algo:
+  name: tqc
+  n_critics: 5
+  n_quantiles: 25
+  n_dropped_per_critic: 2
+  critic_hidden:
+  - 512
+  - 512
+  - 512
+  actor_hidden:
+  - 256
+  - 256
+  critic_layer_norm: false
+  gamma: 0.99
+  tau: 0.005
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  alpha_lr: 0.0003
+  init_alpha: 1.0
+  autotune_alpha: true
+  target_entropy: null
+  huber_kappa: 1.0
+  truncate_actor: false
+  compute_dtype: float32
+env:
+  name: gym
+  id: Pendulum-v1
+  vectorization: sync
+  episode_length: null
