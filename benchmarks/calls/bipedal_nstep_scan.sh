@@ -7,6 +7,7 @@
 #   hardcore: 2 seeds as lanes, 16 envs each, the same settings (ONE shared set, as the source), step by step
 #             (HK=0; session 13 measured scan mode slower than step by step at 16 envs: 590 against 785 updates/s).
 # The two processes share the GPU, so their wall-clock figures are not speeds; episodes and env steps are.
+# EASY_ONLY=1 runs the easy walker alone (for a call too short for Hardcore).
 # Results come back as bw.tgz (episodes.csv per process, the report tables). LIMIT = the seconds the call may take.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
@@ -16,9 +17,9 @@ X0="buffer_capacity=200000;checkpoint_buffer=false;n_step=3"
 X="$X0;host_scan_steps=${K:-100}"; XH="$X0;host_scan_steps=${HK:-0}"
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
-python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
+[ -z "$EASY_ONLY" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
   --out $OUT/hardcore --extra "$XH" > $OUT/logs/hardcore.log 2>&1 &
 wait
-for d in bw_n3 hardcore; do echo "== $d"; python benchmarks/bipedal_walker.py report $OUT/$d 2>&1 | tail -12; done
-pack bw.tgz logs bw_n3 hardcore
+for d in bw_n3 ${EASY_ONLY:-hardcore}; do echo "== $d"; python benchmarks/bipedal_walker.py report $OUT/$d 2>&1 | tail -12; done
+pack bw.tgz logs bw_n3 $([ -z "$EASY_ONLY" ] && echo hardcore)
 echo "end $SECONDS"
