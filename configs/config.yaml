@@ -38,7 +38,8 @@ solved_return: null       # stop once the mean of the last 10 training episode r
 num_seeds: 1              # lanes: seeds seed..seed+num_seeds-1 trained at once, vmapped in one process
 lane_hparams: null        # lanes' own settings, one value per lane: {gamma: [0.99, 0.98], critic_lr: [3e-4, 7e-4]}
 pin_thread: auto          # the loop's Python thread on its own core (auto: on GPU/TPU with >= 2 cores); true / false
-host_scan_steps: auto     # K > 0: K vector steps per jitted call, each env step called back from the program; 0: one call per step (auto: 100 on GPU/TPU at one env, one lane, train_freq 1)
+host_scan_steps: auto     # K > 0: K vector steps per jitted call, each env step called back from the program;
+                          # 0: one call per step; auto: 100 on GPU/TPU at one env, one lane and train_freq 1, else 0
 
 hydra:
   run:
