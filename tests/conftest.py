@@ -59,6 +59,12 @@ def tree_equal(a, b) -> bool:
     return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
 
 
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto` (pyproject.toml's addopts): one worker per core, at most 4. Each worker is a process with its own
+    JAX runtime and compiled programs (about 1 GB each); beyond 4 the suite's few long end-to-end tests set its time."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
 @pytest.fixture
 def key():
     return jax.random.key(0)

@@ -87,7 +87,8 @@ def test_a_nan_termination_is_zeroed():
     from envs.core import EnvState
 
     env = envs.make_single("playground", task=CHEAP)
-    data = jax.tree.map(jnp.zeros_like, env.reset(jax.random.key(0)).pipeline_state)
+    shapes = jax.eval_shape(env.reset, jax.random.key(0)).pipeline_state  # traced, not run: an eager MJX reset takes 25 s on 2 cores
+    data = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
 
     class NaNPhysics:  # the playground env's step, past the blow-up
         def step(self, s, action):
