@@ -5,13 +5,15 @@
 # critics, as FastSAC's) through trainer_vs_brax's PRESET/KEY=VALUE settings, seed 1 each (its C run: 5,437 by 60 s),
 # 62 s each, evaluations every 5 s. The first run fills the compilation cache for C's programs; the learning
 # rates and gamma are traced settings, so their variants read the same programs; the shape changes compile their own.
+# EVAL_S: seconds between evaluations (default 5). Each 128 x 1,000-step evaluation counts in the minute; every 5 s
+# they took 20% of a 63-s run (session 10), every 10 s about half that, at half the curve's resolution.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 B=${B:-62}
 RUNS=${RUNS:-"ant:C:positional:1,ant:C/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-3:positional:1,ant:C/gamma=0.997:positional:1,ant:C/num_envs=1024/updates_per_step=16:positional:1,ant:C/batch_size=1024/updates_per_step=64:positional:1,ant:C/critic_layer_norm=True:positional:1"}
 for spec in ${RUNS//,/ }; do  # one at a time, so a call that runs long still returns the runs it finished
   if [ $SECONDS -gt ${STOP_AFTER:-470} ]; then echo "skipped $spec: $SECONDS s gone"; continue; fi
-  python benchmarks/trainer_vs_brax.py ours --runs "$spec" --budget-s $B --eval-every-s 5 \
+  python benchmarks/trainer_vs_brax.py ours --runs "$spec" --budget-s $B --eval-every-s ${EVAL_S:-5} \
     --compilation-cache /tmp/tqc_cc --out $OUT/ant >> $OUT/logs/ant.log 2>&1
   tail -1 $OUT/ant/summary_ours.md
 done
