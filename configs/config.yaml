@@ -27,6 +27,7 @@ normalize_obs: true
 reward_scale: 1.0
 scan_unroll: 4
 n_step: 1                 # n-step returns, both loops (1: the paper's one-step target)
+split_iteration: false    # on-device only: the iteration as two programs (env steps; updates) compiled in parallel
 # host loop only (gymnasium envs: env=gym env.id=..., env=bipedal_walker, ...); on-device envs refuse other values
 utd: 1.0                  # gradient updates per stored transition
 train_freq: 1             # vector steps between update calls, each doing all their updates (SB3's train_freq)

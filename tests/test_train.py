@@ -398,3 +398,34 @@ def test_n_step_is_checked():
         TrainConfig(n_step=0)
     with pytest.raises(ValueError, match="n_step=2.5 is invalid"):
         TrainConfig(n_step=2.5)
+
+
+def _leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+            for x in jax.tree.leaves(tree)]
+
+
+def test_split_iteration_is_the_same_computation_as_the_one_program():
+    """split_iteration=True: env steps and updates as two programs, compiled in two threads through
+    compile_concurrently, give the one program's states and metrics before and after learning starts."""
+    from tqc_jax.train import SplitIteration
+
+    _, fused = scripted_trainer(learning_starts=20)
+    _, split = scripted_trainer(learning_starts=20, split_iteration=True)
+    assert isinstance(split.iteration, SplitIteration) and not isinstance(fused.iteration, SplitIteration)
+    compiled = compile_concurrently(split, jax.random.key(3))
+    assert isinstance(compiled.iteration.compiled, SplitIteration)  # the two compiled halves
+    a, b, c = fused.init(jax.random.key(3)), split.init(jax.random.key(3)), compiled.init(jax.random.key(3))
+    for _ in range(4):  # 20 env steps per iteration: learning starts at the second
+        a, metrics_a = fused.iteration(a)
+        b, metrics_b = split.iteration(b)
+        c, metrics_c = compiled.iteration(c)
+        assert sorted(metrics_a) == sorted(metrics_b) == sorted(metrics_c)
+        for x, y, z in zip(_leaves((a, metrics_a)), _leaves((b, metrics_b)), _leaves((c, metrics_c))):
+            np.testing.assert_array_equal(y, x)  # bitwise on the CPU
+            np.testing.assert_array_equal(z, y)  # ahead-of-time compiled halves = the jitted halves
+    assert bool(metrics_a["learning"]) and int(a.agent.step) > 0
+    assert split.iteration.collect._cache_size() == split.iteration.learn._cache_size() == 1  # traced once each
+    assert compiled.iteration.jitted is split.iteration and split.iteration._cache_size() == 1
+    with pytest.raises(ValueError, match="split_iteration=1 is invalid: must be True or False"):
+        TrainConfig(split_iteration=1)

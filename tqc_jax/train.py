@@ -42,6 +42,11 @@ class TrainConfig:
     # n-step returns: each stored transition sums the discounted rewards of up to n steps of one episode and
     # bootstraps γ^k later (k <= n, fewer where the episode ends first); 1 is the paper's one-step TD target
     n_step: int = 1
+    # The iteration as TWO jitted, donated programs, env steps + buffer write, then sample + updates, compiled in
+    # parallel threads: the start waits for the slower half instead of the whole (humanoid on the 2-core CPU: 44 s
+    # for the one program, 31 s for its env half, 5 s for its update half). One more launch per iteration; the
+    # same computation (tests/test_train.py checks the two agree). Off by default until measured on a GPU.
+    split_iteration: bool = False
 
     def __post_init__(self) -> None:
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
@@ -52,8 +57,9 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name}={value!r} is invalid: must be a finite number > 0")
-        if not isinstance(self.normalize_obs, bool):
-            raise ValueError(f"normalize_obs={self.normalize_obs!r} is invalid: must be True or False")
+        for name in ("normalize_obs", "split_iteration"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be True or False")
         if self.updates_per_iteration < 1:
             raise ValueError(
                 f"updates_per_step={self.updates_per_step} with unroll_length={self.unroll_length} gives "
@@ -255,8 +261,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
         return state, n_done, return_sum
 
-    def iteration(state: TrainState) -> tuple[TrainState, dict]:
-        state, n_done, return_sum = collect_steps(state)
+    def learn_part(state: TrainState, n_done: jax.Array, return_sum: jax.Array) -> tuple[TrainState, dict]:
         key, learn_key = jax.random.split(state.key)
         learning = state.env_steps >= max(cfg.learning_starts, 1)
         # No lax.cond: the updates always run and a select keeps the old learner before learning starts.
@@ -278,6 +283,9 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             buffer_size=state.buffer.size,
         )
         return state._replace(agent=agent_state, key=key), metrics
+
+    def iteration(state: TrainState) -> tuple[TrainState, dict]:
+        return learn_part(*collect_steps(state))
 
     def policy(actor_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
         return agent.act(actor_params, normalizer(stats)(obs), deterministic=True)
@@ -324,13 +332,49 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
         )
 
+    fused = jax.jit(iteration, donate_argnums=0)
     return Trainer(
         init=jax.jit(init),
-        iteration=jax.jit(iteration, donate_argnums=0),
+        iteration=SplitIteration(jax.jit(collect_steps, donate_argnums=0), jax.jit(learn_part, donate_argnums=0))
+        if cfg.split_iteration else fused,
         evaluate=jax.jit(evaluate),
         policy=policy,
         collect=jax.jit(lambda state: collect_steps(state)[0], donate_argnums=0),
     )
+
+
+class SplitIteration:
+    """The iteration as two jitted programs run one after the other (`TrainConfig.split_iteration`): `collect`
+    (env steps, buffer write, normaliser: state -> (state, episodes ended, their return sum)) and `learn`
+    ((those) -> (state, metrics)), each donating the state. It has jit's `lower` and `_cache_size`, so
+    `compile_concurrently` and the trace counts treat it as one program; its `lower(...).compile()` compiles
+    the two halves in two threads (XLA releases the GIL while it compiles)."""
+
+    def __init__(self, collect: Callable, learn: Callable):
+        self.collect, self.learn = collect, learn
+        self.__name__ = "iteration"
+
+    def __call__(self, state: Any) -> tuple[Any, dict]:
+        return self.learn(*self.collect(state))
+
+    def lower(self, state: Any) -> "_SplitLowered":
+        collect = self.collect.lower(state)
+        return _SplitLowered(collect, self.learn.lower(*collect.out_info))
+
+    def _cache_size(self) -> int:
+        return max(self.collect._cache_size(), self.learn._cache_size())
+
+
+class _SplitLowered:
+    def __init__(self, collect: Any, learn: Any):
+        self.collect, self.learn = collect, learn
+        self.out_info = learn.out_info
+
+    def compile(self) -> SplitIteration:
+        with ThreadPoolExecutor(1, thread_name_prefix="compile-learn") as pool:
+            learn = pool.submit(self.learn.compile)
+            collect = self.collect.compile()
+            return SplitIteration(collect, learn.result())
 
 
 class _Compiled:
