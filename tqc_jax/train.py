@@ -4,6 +4,8 @@ Per iteration: `unroll_length` vector steps of `num_envs` environments (policy â
 ONE ring-buffer write of all of them, ONE buffer sample of (updates, batch), and a `lax.scan` of
 `update_fn`. The host only reads the metrics between iterations. Observations are stored raw and
 normalised with the running statistics when they are used, so the statistics can keep moving.
+`split_iteration` runs the same iteration as two donated programs, env steps then updates, so that
+their compiles can run side by side.
 """
 
 from __future__ import annotations
@@ -332,11 +334,10 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
         )
 
-    fused = jax.jit(iteration, donate_argnums=0)
     return Trainer(
         init=jax.jit(init),
         iteration=SplitIteration(jax.jit(collect_steps, donate_argnums=0), jax.jit(learn_part, donate_argnums=0))
-        if cfg.split_iteration else fused,
+        if cfg.split_iteration else jax.jit(iteration, donate_argnums=0),
         evaluate=jax.jit(evaluate),
         policy=policy,
         collect=jax.jit(lambda state: collect_steps(state)[0], donate_argnums=0),
