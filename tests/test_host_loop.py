@@ -803,3 +803,45 @@ def test_host_scan_steps_auto_picks_scan_mode_only_where_it_was_measured_faster(
     assert host_loop.HostConfig(num_envs=16, host_scan_steps=8).host_scan_steps == 8
     with pytest.raises(ValueError, match="host_scan_steps='always' is invalid: must be auto or an integer >= 0"):
         host_loop.HostConfig(host_scan_steps="always")
+
+
+def test_scan_mode_runs_no_chunk_that_a_row_would_cut_short(tmp_path, monkeypatch):
+    """A chunk cut short (a metrics row, checkpoint or the end falling due inside it) would still compute
+    its remaining steps' updates and drop them. Where a whole chunk does not fit before the next such
+    point, the loop goes step by step: every chunk after learning starts is all learning steps, and the
+    steps before a row run as single calls. (Before this, at 16 envs on the CPU, eval rows every 19
+    vector steps and 100-step chunks made the loop 5x slower than step by step.)"""
+    import tqc_jax.host_loop as host_loop
+
+    calls = {"scan": [], "step": 0}
+    real = host_loop.make_host_trainer
+
+    def spy(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+
+        def scan(carry, action, batch_size, callback):
+            active = []  # each step's active flag, as the host part hands it to the program
+
+            def host_part(a):
+                rows, flags = callback(a)
+                active.append(int(flags[0]))
+                return rows, flags
+
+            out = trainer.scan(carry, action, batch_size, host_part)
+            calls["scan"].append(active)
+            return out
+
+        def step(*a, **k):
+            calls["step"] += 1
+            return trainer.step(*a, **k)
+
+        return trainer._replace(scan=scan, step=step)
+
+    monkeypatch.setattr("tqc_jax.run.make_host_trainer", spy)
+    # 2 envs: a row every 100 env steps is every 50 or more vector steps (a reset step stores nothing)
+    run(_cfg(tmp_path, "fit", "total_env_steps=300", "warmup_steps=40", "learning_starts=40", "eval_every=100",
+             "checkpoint_every=1000", "host_scan_steps=7"))
+    assert len(calls["scan"]) >= 18 and all(c == [1] * 7 for c in calls["scan"])  # no chunk has a no-op step
+    assert calls["step"] >= 3  # the steps before each row that a chunk would have overrun
+    rows = list(csv.DictReader((tmp_path / "fit" / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [100, 200, 300]

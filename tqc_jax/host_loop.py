@@ -880,13 +880,59 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             chunk["error"], chunk["done"] = err, True
             return noop_rows, noop_flags
 
+    def chunk_fits() -> bool:
+        """Whether a whole chunk runs before the next metrics row, checkpoint, end of the run or batch-size
+        change can fall due. A chunk cut short still runs its remaining steps as no-ops, updates computed
+        and dropped (the program's length is fixed), so a chunk that would be cut is run step by step
+        instead: the same steps and results, no update wasted. A vector step stores at most `num_envs`
+        rows per lane (fewer at a reset step) and adds at most `updates_per_call` updates; only a stop rule
+        (max_episodes, solved_return) or an interrupt still ends a chunk early."""
+        k_steps, n_envs = hc.host_scan_steps, hc.num_envs
+        gap = min(next_eval, next_checkpoint, hc.total_env_steps) - env_steps
+        return (gap > (k_steps - 1) * n_envs
+                and hc.batch_size_at(updates + k_steps * hc.updates_per_call) == hc.batch_size_at(updates))
+
+    def one_step() -> tuple[Any, bool]:
+        """One vector step, one jitted call (step by step): (the action on the device, whether a stop rule
+        ended the run)."""
+        nonlocal carry, updates, metrics, action
+        step, learn_now, batch_size = env_part(action)
+        t_b = time.perf_counter()
+        carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
+                                                       batch_size)
+        if ASYNC_ACTION_COPY:  # the action's device→host copy queued behind the step now, not at the fetch
+            action_dev.copy_to_host_async()
+        phase["t_dispatch"] += time.perf_counter() - t_b
+        if learn_now:
+            updates += hc.updates_per_call
+            metrics = step_metrics
+        record_episodes(step)
+        t_b = time.perf_counter()
+        action = np.asarray(action_dev)  # the one device→host transfer of the step
+        phase["t_wait"] += time.perf_counter() - t_b
+        if progress is not None and progress.due():
+            progress.show(env_steps, last_eval)
+        stop = stop_rule()
+        if log_due(stop):
+            log_point(stop)
+        if stop:
+            report_stop()
+        return action_dev, stop
+
     def run_scan_mode() -> None:
         """Chunks of `host_scan_steps` vector steps, one call each, until the run ends; between chunks the
-        same metrics rows, evaluations, checkpoints and stop rules as step by step."""
-        nonlocal carry, metrics
+        same metrics rows, evaluations, checkpoints and stop rules as step by step. Where a chunk would be
+        cut short by a row, checkpoint, the end or a batch-size change, the steps up to it go step by step."""
+        nonlocal carry, metrics, action
         action_dev = jnp.asarray(action)
         while env_steps < hc.total_env_steps:
             interrupt.check()  # between chunks, where the carry and the counters agree
+            if not chunk_fits():
+                action = np.asarray(action_dev)
+                action_dev, stop = one_step()
+                if stop:
+                    return
+                continue
             chunk.update(batch_size=hc.batch_size_at(updates), done=False, error=None, stop=False)
             env_before, t_b = phase["t_env"], time.perf_counter()
             carry, action_dev, stacked_at, learned = trainer.scan(carry, action_dev, chunk["batch_size"], host_part)
@@ -909,30 +955,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     def run_step_mode() -> None:
         """One jitted call per vector step until the run ends."""
-        nonlocal carry, updates, metrics, action
         while env_steps < hc.total_env_steps:
             interrupt.check()  # between vector steps, where the carry and the counters agree
-            step, learn_now, batch_size = env_part(action)
-            t_b = time.perf_counter()
-            carry, action_dev, step_metrics = trainer.step(carry, packed, env_steps < hc.warmup_steps, learn_now,
-                                                           batch_size)
-            if ASYNC_ACTION_COPY:  # the action's device→host copy queued behind the step now, not at the fetch
-                action_dev.copy_to_host_async()
-            phase["t_dispatch"] += time.perf_counter() - t_b
-            if learn_now:
-                updates += hc.updates_per_call
-                metrics = step_metrics
-            record_episodes(step)
-            t_b = time.perf_counter()
-            action = np.asarray(action_dev)  # the one device→host transfer of the step
-            phase["t_wait"] += time.perf_counter() - t_b
-            if progress is not None and progress.due():
-                progress.show(env_steps, last_eval)
-            stop = stop_rule()
-            if log_due(stop):
-                log_point(stop)
-            if stop:
-                report_stop()
+            if one_step()[1]:
                 return
 
     interrupt = DeferredInterrupt().install()
