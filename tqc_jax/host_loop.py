@@ -32,8 +32,10 @@ step sets the pace, not the device. Scan mode runs K vector steps in ONE call: a
 the host for the env step through an ordered `io_callback` (the host part: env step, rows, counters, update
 credit, episodes; it returns the rows and flags active / learn / random) and then does on the device what a
 step does (store, update where due, act on the updated actor). The keys split as step by step, so both
-modes run the same steps; a chunk ends early (its further steps no-ops) wherever step by step would write a
-metrics row, evaluate, checkpoint, stop, change batch size or honour an interrupt.
+modes run the same steps. The program's length is fixed, so a chunk cut short would still compute its
+further (no-op) steps' updates and drop them: where a whole chunk does not fit before the next metrics row,
+evaluation, checkpoint, end of the run or batch-size change, those steps go step by step instead. Only a stop
+rule or an interrupt still ends a chunk early.
 """
 
 from __future__ import annotations
