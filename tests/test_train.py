@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tree_equal
 from test_envs import Scripted
 
 import envs
@@ -400,11 +401,6 @@ def test_n_step_is_checked():
         TrainConfig(n_step=2.5)
 
 
-def _leaves(tree):
-    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
-            for x in jax.tree.leaves(tree)]
-
-
 def test_split_iteration_is_the_same_computation_as_the_one_program():
     """split_iteration=True: env steps and updates as two programs, compiled in two threads through
     compile_concurrently, give the one program's states and metrics before and after learning starts."""
@@ -421,9 +417,8 @@ def test_split_iteration_is_the_same_computation_as_the_one_program():
         b, metrics_b = split.iteration(b)
         c, metrics_c = compiled.iteration(c)
         assert sorted(metrics_a) == sorted(metrics_b) == sorted(metrics_c)
-        for x, y, z in zip(_leaves((a, metrics_a)), _leaves((b, metrics_b)), _leaves((c, metrics_c))):
-            np.testing.assert_array_equal(y, x)  # bitwise on the CPU
-            np.testing.assert_array_equal(z, y)  # ahead-of-time compiled halves = the jitted halves
+        assert tree_equal((b, metrics_b), (a, metrics_a))  # bitwise on the CPU
+        assert tree_equal((c, metrics_c), (b, metrics_b))  # ahead-of-time compiled halves = the jitted halves
     assert bool(metrics_a["learning"]) and int(a.agent.step) > 0
     assert split.iteration.collect._cache_size() == split.iteration.learn._cache_size() == 1  # traced once each
     assert compiled.iteration.jitted is split.iteration and split.iteration._cache_size() == 1

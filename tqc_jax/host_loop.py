@@ -537,7 +537,8 @@ def resolve_scan_steps(num_envs: int, num_seeds: int, train_freq: int) -> int:
     """`host_scan_steps=auto`: scan mode (AUTO_SCAN_STEPS steps a call) where it was measured faster, a GPU/TPU
     backend at one env and one lane with train_freq 1 (the loop's per-call host cost sets the pace there);
     otherwise step by step. On the CPU backend XLA runs the scan's callbacks inside the call and scan mode is
-    slower; at 16 envs (16 updates a step) it was slower too, 590 against 785 updates/s on an H200."""
+    slower; at 16 envs (16 updates a step) it was slower too, 590 against 785 updates/s on an H200, in a run whose
+    rows cut every chunk short (wasted updates, since fixed: `chunk_fits`); 16 envs are not remeasured."""
     if jax.default_backend() == "cpu" or (num_envs, num_seeds, train_freq) != (1, 1, 1):
         return 0
     return AUTO_SCAN_STEPS
