@@ -58,13 +58,48 @@ def best_window_mean(returns: list[float], window: int = 100) -> float | None:
 
 
 def episode_stats(rows: list[dict]) -> dict:
-    """The statistics of one seed's episodes (rows of episodes.csv, in order)."""
+    """The statistics of one seed's episodes (rows of episodes.csv, in order), and the per-episode curve
+    (return, env steps and wall-clock at each episode's end) that `equal_episodes` compares runs by."""
     returns = [float(r["return"]) for r in rows]
     hit = episodes_to(returns)
     return dict(episodes=len(returns), env_steps=int(rows[-1]["env_steps"]) if rows else 0, episodes_to_300=hit,
                 wall_s_to_300=float(rows[hit - 1]["wall_s"]) if hit else None, max_return=max(returns, default=None),
                 best_100_mean=best_window_mean(returns), first_episode_300=first_episode_at(returns),
-                best_10_mean=best_window_mean(returns, 10))
+                best_10_mean=best_window_mean(returns, 10),
+                curve=dict(returns=returns, env_steps=[int(r["env_steps"]) for r in rows],
+                           wall_s=[float(r["wall_s"]) for r in rows]))
+
+
+def equal_episodes(results: list[dict]) -> list[str]:
+    """What parallel envs cost in sample efficiency: where one task's runs used different numbers of envs,
+    each envs count's runs at the same episode count K (the fewest episodes any of those runs has), as medians
+    over its seeds: the env steps and wall-clock K episodes took, the mean return of episodes 1..K, and the best
+    10- and 100-episode means within them. More env steps for the same episodes means the walker fell sooner,
+    i.e. less was learned per episode."""
+    lines = []
+    for task in sorted({r["task"] for r in results}):
+        rs = [r for r in results if r["task"] == task and r.get("curve") and r["curve"]["returns"]]
+        if len({r["num_envs"] for r in rs}) < 2:
+            continue
+        k = min(len(r["curve"]["returns"]) for r in rs)
+        lines += [f"Equal episodes, {task}: every run at its episode {k}, medians over the seeds of each envs count",
+                  "| impl | envs | seeds | env steps at K | wall s at K | mean return of episodes 1..K | "
+                  "best 10-ep mean ≤ K | best 100-ep mean ≤ K |", "|---|---|---|---|---|---|---|---|"]
+        groups = {}
+        for r in rs:
+            groups.setdefault((r["impl"], r["num_envs"]), []).append(r)
+
+        def med(values):
+            values = [v for v in values if v is not None]
+            return f"{np.median(values):,.0f}" if values else "–"
+
+        for (impl, n), g in sorted(groups.items()):
+            c = [r["curve"] for r in g]
+            lines.append(f"| {impl} | {n} | {len(g)} | {med([x['env_steps'][k - 1] for x in c])} | "
+                         f"{med([x['wall_s'][k - 1] for x in c])} | {med([np.mean(x['returns'][:k]) for x in c])} | "
+                         f"{med([best_window_mean(x['returns'][:k], 10) for x in c])} | "
+                         f"{med([best_window_mean(x['returns'][:k], 100) for x in c])} |")
+    return lines
 
 
 def own_stop(rows: list[dict], task: str) -> list[dict]:
@@ -167,6 +202,8 @@ def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None
                   episodes_to_300=hit, wall_s_to_300=times[hit - 1] if hit else None,
                   max_return=max(returns, default=None), best_100_mean=best_window_mean(returns),
                   first_episode_300=first_episode_at(returns), best_10_mean=best_window_mean(returns, 10),
+                  curve=dict(returns=returns, env_steps=[int(x) for x in np.cumsum(env.get_episode_lengths())],
+                             wall_s=times),
                   hyperparameters=RL_ZOO_BIPEDAL, device=device)
     (out / f"sb3_easy_s{seed}.json").write_text(json.dumps(result, indent=1))
 
@@ -201,14 +238,15 @@ def report(results: list[dict]) -> str:
         best100 = [r["best_100_mean"] for r in rs if r["task"] == "hardcore" and r.get("best_100_mean") is not None]
         if best100:
             lines.append(f"- {label}, hardcore: best 100-episode mean {max(best100):.0f}")
-    return "\n".join(lines)
+    equal = equal_episodes(results)
+    return "\n".join(lines + ([""] + equal if equal else []))
 
 
 def main(argv: list[str]) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["easy", "hardcore", "sb3", "report", "_sb3"])
     p.add_argument("dirs", nargs="*", type=Path)
-    p.add_argument("--out", type=Path, default=Path("."))
+    p.add_argument("--out", type=Path, default=None, help="where results go (report: the first DIR by default)")
     p.add_argument("--seeds", default="0")
     p.add_argument("--budget-s", type=float, default=100.0, help="wall-clock limit of each run")
     p.add_argument("--envs", type=int, default=1)
@@ -221,6 +259,7 @@ def main(argv: list[str]) -> None:
     p.add_argument("--device", default="auto", help="sb3: torch device (auto: cuda where available)")
     p.add_argument("--extra", default="", help="more key=value overrides for our runs, separated by ;")
     a = p.parse_args(argv)
+    a.out = a.out or (a.dirs[0] if a.what == "report" and a.dirs else Path("."))
     a.out.mkdir(parents=True, exist_ok=True)
     seeds = [int(s) for s in a.seeds.split(",")]
     if a.what == "_sb3":

@@ -50,3 +50,34 @@ def test_a_lane_is_counted_as_its_own_run_would_stop():
     assert len(bw.own_stop(rows, "easy")) == 15
     assert len(bw.own_stop([{"return": "0"}] * 450, "easy")) == 400  # max_episodes=400
     assert len(bw.own_stop([{"return": "400"}] * 1200, "hardcore")) == 1000  # no solved rule on hardcore
+
+
+def _run(num_envs, returns, steps_per_episode, seed=0, task="hardcore"):
+    """A result as run_ours writes it, from a scripted curve: episode i ends at i * steps_per_episode steps."""
+    rows = [{"return": str(r), "env_steps": str((i + 1) * steps_per_episode), "wall_s": str((i + 1) * 0.5)}
+            for i, r in enumerate(returns)]
+    return dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=num_envs, status="finished", wall_s=1.0,
+                **bw.episode_stats(rows))
+
+
+def test_equal_episodes_compares_envs_counts_at_the_fewest_episodes_any_run_has():
+    rng = np.random.default_rng(1)
+    one = [_run(1, list(rng.uniform(-100, 300, 150)), 100, seed=s) for s in range(3)]
+    many = [_run(16, list(rng.uniform(-100, 300, 400)), 60, seed=s) for s in range(2)]
+    lines = bw.equal_episodes(one + many)
+    k = 150  # the 1-env runs have the fewest episodes
+    assert lines[0].startswith(f"Equal episodes, hardcore: every run at its episode {k}")
+    row1, row16 = (next(x for x in lines if x.startswith(f"| tqc_jax tqc_plus | {n} |")) for n in (1, 16))
+    cells1, cells16 = row1.split(" | "), row16.split(" | ")
+    assert cells1[2] == "3" and cells16[2] == "2"  # seeds per envs count
+    assert cells1[3] == f"{k * 100:,}" and cells16[3] == f"{k * 60:,}"  # env steps at episode K
+    assert cells1[4] == f"{k * 0.5:,.0f}"
+    mean_returns = [np.mean(r["curve"]["returns"][:k]) for r in many]
+    assert cells16[5] == f"{np.median(mean_returns):,.0f}"
+    best10 = [max(np.convolve(r["curve"]["returns"][:k], np.ones(10) / 10, "valid")) for r in one]
+    assert cells1[6] == f"{np.median(best10):,.0f}"
+    best100 = [max(np.convolve(r["curve"]["returns"][:k], np.ones(100) / 100, "valid")) for r in many]
+    assert cells16[7].rstrip(" |") == f"{np.median(best100):,.0f}"
+    # one envs count only: nothing to compare; and the report carries the section where there is
+    assert bw.equal_episodes(one) == []
+    assert "Equal episodes, hardcore" in bw.report(one + many)

@@ -8,6 +8,8 @@
 #             (HK=0; session 13 measured scan mode slower than step by step at 16 envs: 590 against 785 updates/s).
 # The two processes share the GPU, so their wall-clock figures are not speeds; episodes and env steps are.
 # EASY_ONLY=1 runs the easy walker alone (for a call too short for Hardcore).
+# HC1=1 adds Hardcore at ONE env per lane (seeds 0,1 as lanes, the same settings) beside the 16-env run, so the
+# report's "Equal episodes" table says what 16 envs cost per episode (issue 4's parallelism cost).
 # Results come back as bw.tgz (episodes.csv per process, the report tables). LIMIT = the seconds the call may take.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
@@ -19,7 +21,11 @@ python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $B
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
 [ -z "$EASY_ONLY" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
   --out $OUT/hardcore --extra "$XH" > $OUT/logs/hardcore.log 2>&1 &
+[ -z "$EASY_ONLY" ] && [ -n "$HC1" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 1 \
+  --budget-s $BB --out $OUT/hardcore1 --extra "$XH" > $OUT/logs/hardcore1.log 2>&1 &
 wait
-for d in bw_n3 ${EASY_ONLY:-hardcore}; do echo "== $d"; python benchmarks/bipedal_walker.py report $OUT/$d 2>&1 | tail -12; done
-pack bw.tgz logs bw_n3 $([ -z "$EASY_ONLY" ] && echo hardcore)
+echo "== bw_n3"; python benchmarks/bipedal_walker.py report $OUT/bw_n3 2>&1 | tail -12
+[ -z "$EASY_ONLY" ] && { echo "== hardcore"; python benchmarks/bipedal_walker.py report $OUT/hardcore \
+  $([ -n "$HC1" ] && echo $OUT/hardcore1) 2>&1 | tail -16; }
+pack bw.tgz logs bw_n3 $([ -z "$EASY_ONLY" ] && echo hardcore) $([ -z "$EASY_ONLY" ] && [ -n "$HC1" ] && echo hardcore1)
 echo "end $SECONDS"
