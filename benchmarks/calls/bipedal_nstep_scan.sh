@@ -1,6 +1,7 @@
 #!/bin/bash
 # One device call (run from the repo root; carry .whl), about 9.5 minutes: issue 4's BipedalWalker-v3 median <= 40
-# episodes and Hardcore within 1000 episodes, both with what landed in sessions 11-12 and never ran on a GPU:
+# episodes, and Hardcore's first few hundred episodes, both with what landed in sessions 11-12 and never ran on a GPU
+# (sharing the GPU, Hardcore cannot reach 1000 episodes here: hardcore_1000.sh runs one seed alone for that):
 #   bw_n3:    easy, 5 seeds as lanes of one process, algo=tqc_plus with 3-step returns, in scan mode
 #             (host_scan_steps=100: the env step called back from inside the jitted scan, one call per 100 vector
 #             steps instead of one per step);

@@ -1,0 +1,18 @@
+#!/bin/bash
+# One device call (run from the repo root; carry .whl), about 9.5 minutes: issue 4's BipedalWalkerHardcore-v3,
+# best 100-episode mean within 1000 episodes, with the easy walker's settings (algo=tqc_plus, UTD 4).
+# ONE seed with the GPU to itself: 1,000 Hardcore episodes are roughly 250k env steps (session 10's episodes
+# averaged 110-310 steps), i.e. about 1M updates at UTD 4, about 360 s of updates at the core's 2,769 updates/s
+# (H100, issue 2). Two lanes, or processes sharing the GPU, do not fit in one call (BENCHMARKS.md, session 15).
+# 16 async envs, step by step (HK=100 for scan mode). SEED picks the seed (default 0); N_STEP the n-step returns
+# (default 1, the preset). The run stops at 1000 episodes or at the call's limit, whichever comes first.
+source benchmarks/calls/device_setup.sh
+mkdir -p $OUT/logs
+L=${LIMIT:-570}
+BB=$((L - SECONDS - 40)); echo "budget $BB s"
+python benchmarks/bipedal_walker.py hardcore --seeds ${SEED:-0} --envs ${ENVS:-16} --budget-s $BB --out $OUT/hc1000 \
+  --extra "buffer_capacity=1000000;checkpoint_buffer=false;n_step=${N_STEP:-1};host_scan_steps=${HK:-0}" \
+  > $OUT/logs/hc1000.log 2>&1
+python benchmarks/bipedal_walker.py report $OUT/hc1000 2>&1 | tail -6
+pack hc1000.tgz logs hc1000
+echo "end $SECONDS"
