@@ -76,6 +76,10 @@ def equal_episodes(results: list[dict]) -> list[str]:
     over its seeds: the env steps and wall-clock K episodes took, the mean return of episodes 1..K, and the best
     10- and 100-episode means within them. More env steps for the same episodes means the walker fell sooner,
     i.e. less was learned per episode."""
+    def med(values):
+        values = [v for v in values if v is not None]
+        return f"{np.median(values):,.0f}" if values else "–"
+
     lines = []
     for task in sorted({r["task"] for r in results}):
         rs = [r for r in results if r["task"] == task and r.get("curve") and r["curve"]["returns"]]
@@ -88,11 +92,6 @@ def equal_episodes(results: list[dict]) -> list[str]:
         groups = {}
         for r in rs:
             groups.setdefault((r["impl"], r["num_envs"]), []).append(r)
-
-        def med(values):
-            values = [v for v in values if v is not None]
-            return f"{np.median(values):,.0f}" if values else "–"
-
         for (impl, n), g in sorted(groups.items()):
             c = [r["curve"] for r in g]
             lines.append(f"| {impl} | {n} | {len(g)} | {med([x['env_steps'][k - 1] for x in c])} | "

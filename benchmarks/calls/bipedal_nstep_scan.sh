@@ -20,13 +20,14 @@ X0="buffer_capacity=200000;checkpoint_buffer=false;n_step=3"
 X="$X0;host_scan_steps=${K:-100}"; XH="$X0;host_scan_steps=${HK:-0}"
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
-[ -z "$EASY_ONLY" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
+HARD=$([ -z "$EASY_ONLY" ] && echo hardcore); HARD1=$([ -n "$HARD" ] && [ -n "$HC1" ] && echo hardcore1)
+[ -n "$HARD" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
   --out $OUT/hardcore --extra "$XH" > $OUT/logs/hardcore.log 2>&1 &
-[ -z "$EASY_ONLY" ] && [ -n "$HC1" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 1 \
+[ -n "$HARD1" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 1 \
   --budget-s $BB --out $OUT/hardcore1 --extra "$XH" > $OUT/logs/hardcore1.log 2>&1 &
 wait
 echo "== bw_n3"; python benchmarks/bipedal_walker.py report $OUT/bw_n3 2>&1 | tail -12
-[ -z "$EASY_ONLY" ] && { echo "== hardcore"; python benchmarks/bipedal_walker.py report $OUT/hardcore \
-  $([ -n "$HC1" ] && echo $OUT/hardcore1) 2>&1 | tail -16; }
-pack bw.tgz logs bw_n3 $([ -z "$EASY_ONLY" ] && echo hardcore) $([ -z "$EASY_ONLY" ] && [ -n "$HC1" ] && echo hardcore1)
+[ -n "$HARD" ] && { echo "== hardcore"; python benchmarks/bipedal_walker.py report $OUT/hardcore \
+  ${HARD1:+$OUT/hardcore1} 2>&1 | tail -16; }
+pack bw.tgz logs bw_n3 $HARD $HARD1
 echo "end $SECONDS"
