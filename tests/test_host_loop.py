@@ -136,18 +136,31 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
 
 
 def test_resume_continues_the_episode_count_and_the_metrics(tmp_path):
+    """The newest checkpoint removed, as a run killed hard after writing rows past its last checkpoint
+    leaves it: the resume continues from the older one and drops the rows written after it, so the
+    episode numbers and the metrics' steps do not repeat."""
+    import shutil
+
+    from tqc_jax.checkpoint import latest
+    from tqc_jax.run import resume_config
+
     first = run(_cfg(tmp_path, "r", "total_env_steps=300", "warmup_steps=100", "learning_starts=100",
                      "eval_every=150", "checkpoint_every=150"))
     episodes_before = list(csv.DictReader((first / "episodes.csv").open()))
-    from tqc_jax.run import resume_config
+    newest = latest(first / "checkpoints")
+    shutil.rmtree(newest[1])
+    resumed_at = latest(first / "checkpoints")[0]
+    assert 0 < resumed_at < newest[0] and max(int(r["env_steps"]) for r in episodes_before) > resumed_at
 
     run(resume_config(first, ["total_env_steps=600"]))
     episodes = list(csv.DictReader((first / "episodes.csv").open()))
     numbers = [int(r["episode"]) for r in episodes]
     assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) > len(episodes_before)
+    kept = [r for r in episodes_before if int(r["env_steps"]) <= resumed_at]
+    assert episodes[:len(kept)] == kept and int(episodes[len(kept)]["env_steps"]) > resumed_at
     metrics = list(csv.DictReader((first / "metrics.csv").open()))
     steps = [int(r["env_steps"]) for r in metrics]
-    assert steps == sorted(steps) and steps[0] < 300 < steps[-1] and steps[-1] >= 600
+    assert steps == sorted(set(steps)) and steps[0] < 300 < steps[-1] and steps[-1] >= 600
     updates = [int(r["updates"]) for r in metrics]
     assert updates == sorted(updates) and updates[-1] > max(u for s, u in zip(steps, updates) if s <= 300) > 0
     assert int(metrics[-1]["episodes"]) == numbers[-1]

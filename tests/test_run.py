@@ -123,6 +123,26 @@ def test_resume_continues_to_the_same_result(tmp_path, reset, extra):
         assert a[key] == b[key], key  # bitwise on CPU
 
 
+def test_a_resume_drops_the_rows_written_after_its_checkpoint(tmp_path):
+    """A run killed hard (or stopped by a fault) has written metrics rows past its last checkpoint; the resume
+    continues from that checkpoint and drops them, so the file holds each step once, as the uninterrupted run's."""
+    import shutil
+
+    extra = ("eval_every=256", "checkpoint_every=512")
+    full = run(tiny_cfg(tmp_path / "full", *extra))
+    part = run(tiny_cfg(tmp_path / "part", *extra))
+    shutil.rmtree(checkpoint.latest(part / "checkpoints")[1])  # the checkpoint at 1024: as if killed before it
+    assert checkpoint.latest(part / "checkpoints")[0] == 512
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "part", *extra), resolve=True)
+    cfg["resume"] = str(part)
+    run(cfg)
+    a = list(csv.DictReader((full / "metrics.csv").open()))
+    b = list(csv.DictReader((part / "metrics.csv").open()))
+    assert [r["env_steps"] for r in b] == [r["env_steps"] for r in a] == ["256", "512", "768", "1024"]
+    for key in ("critic_loss", "eval_return_mean"):
+        assert [r[key] for r in b] == [r[key] for r in a], key  # bitwise on CPU
+
+
 class NaNPendulum(Pendulum):
     """Observations turn NaN after the 30th step of an episode."""
 

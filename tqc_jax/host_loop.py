@@ -646,7 +646,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     orbax checkpoints of the whole HostState (buffer optional), progress bar, learning-curve PNG.
 
     A resume restores the whole state (agent, buffer, normaliser, counters, keys) and continues the
-    episode count and both CSVs; the host simulators themselves cannot be checkpointed, so the
+    episode count and both CSVs, less the rows written after the checkpoint it continues (a run killed hard
+    or stopped by a fault writes some; they would be repeated), and TensorBoard's events after it; the host simulators themselves cannot be checkpointed, so the
     episodes running at the checkpoint are dropped and every env starts a fresh episode.
 
     With lanes (num_seeds > 1), episodes.csv has a `seed` column and numbers each seed's episodes on
@@ -656,8 +657,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     import time
     from pathlib import Path
 
-    from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _tensorboard,
-                             DeferredInterrupt, save_on_interrupt, save_state)
+    from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _steps_at_most,
+                             _tensorboard, DeferredInterrupt, drop_rows_after, save_on_interrupt, save_state)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -675,8 +676,16 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     credit = float(state.update_credit)
     key = state.key
     agent_state, buffer_state, stats = state.agent, state.buffer, state.obs_stats
-    writer = _tensorboard(run_dir / "tb")
     csv_path, episodes_path = run_dir / "metrics.csv", run_dir / "episodes.csv"
+    resumed_at = env_steps if cfg.get("resume") else None
+    if resumed_at is not None:  # rows written after the checkpoint (a hard kill, a fault) would be repeated
+        dropped = (drop_rows_after(csv_path, _steps_at_most(resumed_at)),
+                   drop_rows_after(episodes_path, lambda r: int(r["episode"]) <= lane_episodes[
+                       int(r["seed"]) - hc.seed if lanes > 1 else 0]))
+        if any(dropped):
+            print(f"resume: dropped {dropped[0]} metrics rows and {dropped[1]} episodes written after the "
+                  f"checkpoint at env step {resumed_at}", flush=True)
+    writer = _tensorboard(run_dir / "tb", resumed_at)
     eval_every = int(cfg.get("eval_every", 10_000))
     checkpoint_every = int(cfg.get("checkpoint_every", 50_000))
     next_eval = (env_steps // eval_every + 1) * eval_every

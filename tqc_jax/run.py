@@ -212,7 +212,11 @@ def run(cfg: Any) -> Path:
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
         return run_dir
     csv_path = run_dir / "metrics.csv"
-    log = _MetricsLog(csv_path, _tensorboard(run_dir / "tb"), trainer.evaluate)
+    resumed_at = int(state.env_steps) if resume else None
+    if resume and (dropped := drop_rows_after(csv_path, _steps_at_most(resumed_at))):
+        print(f"resume: dropped {dropped} metrics rows written after the checkpoint at env step {resumed_at}",
+              flush=True)
+    log = _MetricsLog(csv_path, _tensorboard(run_dir / "tb", resumed_at), trainer.evaluate)
     per_iteration = train_cfg.env_steps_per_iteration
     n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
     start_iteration = int(state.env_steps) // per_iteration
@@ -462,12 +466,39 @@ def _append_csv(path: Path, row: dict) -> None:
         csv.DictWriter(f, fieldnames=fields).writerow(row)
 
 
-def _tensorboard(path: Path):
+def _tensorboard(path: Path, resumed_at: int | None = None):
+    """TensorBoard's writer for `path`; a resume at env step `resumed_at` hides the events written after
+    that step by the run it continues (TensorBoard's purge step), as `drop_rows_after` does for the CSVs."""
     try:
         from tensorboardX import SummaryWriter
     except ImportError:
         return None
-    return SummaryWriter(str(path))
+    return SummaryWriter(str(path), purge_step=None if resumed_at is None else int(resumed_at) + 1)
+
+
+def drop_rows_after(path: Path, keep: Callable[[dict], bool]) -> int:
+    """A resumed run's CSV without the rows the run it continues wrote after its checkpoint (a run killed
+    hard, or stopped by a fault, writes rows past its last checkpoint; resuming would repeat them).
+    Rewrites `path` keeping the rows `keep` accepts, through a temporary file (a crash mid-rewrite leaves
+    the old file whole); returns the number dropped."""
+    if not path.exists():
+        return 0
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames or [], list(reader)
+    kept = [r for r in rows if keep(r)]
+    if len(kept) < len(rows):
+        tmp = path.with_name(path.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(tmp, path)
+    return len(rows) - len(kept)
+
+
+def _steps_at_most(step: int) -> Callable[[dict], bool]:
+    return lambda row: int(float(row["env_steps"])) <= step
 
 
 def initial_key(train_cfg: Any) -> jax.Array:
