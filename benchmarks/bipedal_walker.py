@@ -207,6 +207,21 @@ def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None
     (out / f"sb3_easy_s{seed}.json").write_text(json.dumps(result, indent=1))
 
 
+def censored_median(runs: list[dict]) -> str:
+    """Median and range of episodes to 300 over every seed, the unsolved ones included: a seed that did not
+    reach 300 within its E episodes took more than E, and counts as slower than every solved seed. Where the
+    median falls on such a seed it is given as a lower bound ("> E"), never as the median of the solved alone."""
+    keyed = sorted(((r["episodes_to_300"], False) if r["episodes_to_300"] is not None else (r["episodes"], True)
+                    for r in runs), key=lambda v: (v[1], v[0]))  # solved first (ascending), then the unsolved
+    n = len(keyed)
+    middle = keyed[(n - 1) // 2: n // 2 + 1]  # one element (n odd) or two (n even)
+    bound = np.mean([e for e, _ in middle])  # the median itself, or (an unsolved seed among `middle`) a lower bound
+    median = f"> {bound:g}" if any(censored for _, censored in middle) else f"{bound:g}"
+    low, high = keyed[0], keyed[-1]
+    return (f"median {median}, range {'> ' if low[1] else ''}{low[0]}–{'> ' if high[1] else ''}{high[0]}"
+            + (" (unsolved seeds count as more than the episodes they ran)" if high[1] else ""))
+
+
 def report(results: list[dict]) -> str:
     lines = ["| impl | task | seed | envs | episodes to 300 | wall s to 300 | episodes | env steps | first episode ≥ 300 | "
              "max return | best 10-ep mean | best 100-ep mean | status |",
@@ -227,16 +242,18 @@ def report(results: list[dict]) -> str:
         groups.setdefault((r["impl"], json.dumps(r.get("setting"), sort_keys=True)), []).append(r)
     for (impl, setting), rs in sorted(groups.items()):
         label = impl + (f" {setting}" if setting != "null" else "")
-        hits = [r["episodes_to_300"] for r in rs if r["task"] == "easy"]
-        if hits:
-            solved = [h for h in hits if h is not None]
+        easy = [r for r in rs if r["task"] == "easy"]
+        if easy:
+            solved = [r["episodes_to_300"] for r in easy if r["episodes_to_300"] is not None]
             best10 = [r["best_10_mean"] for r in rs if r.get("best_10_mean") is not None]
-            lines.append(f"- {label}, easy: {len(solved)}/{len(hits)} seeds reached 300; episodes median "
-                         f"{np.median(solved) if solved else '–'}, range {min(solved, default='–')}–{max(solved, default='–')}"
-                         + (f"; best 10-episode mean median {np.median(best10):.0f}" if best10 else ""))
+            lines.append(f"- {label}, easy: {len(solved)}/{len(easy)} seeds reached 300; episodes "
+                         + censored_median(easy) + (f"; best 10-episode mean median {np.median(best10):.0f}"
+                                                    if best10 else ""))
         best100 = [r["best_100_mean"] for r in rs if r["task"] == "hardcore" and r.get("best_100_mean") is not None]
         if best100:
-            lines.append(f"- {label}, hardcore: best 100-episode mean {max(best100):.0f}")
+            lines.append(f"- {label}, hardcore: best 100-episode mean median {np.median(best100):.0f}, range "
+                         f"{min(best100):.0f}–{max(best100):.0f} over {len(best100)} seeds"
+                         f" (of {sum(r['task'] == 'hardcore' for r in rs)}; a seed needs 100 episodes)")
     equal = equal_episodes(results)
     return "\n".join(lines + ([""] + equal if equal else []))
 

@@ -81,3 +81,19 @@ def test_equal_episodes_compares_envs_counts_at_the_fewest_episodes_any_run_has(
     # one envs count only: nothing to compare; and the report carries the section where there is
     assert bw.equal_episodes(one) == []
     assert "Equal episodes, hardcore" in bw.report(one + many)
+
+
+def test_the_easy_median_counts_the_seeds_that_never_reached_300():
+    """Unsolved seeds took more episodes than they ran: the median over all seeds, a lower bound where it
+    falls on one, never the median of the solved seeds alone."""
+    def runs(solved, unsolved):
+        rs = [dict(episodes_to_300=e, episodes=e + 20) for e in solved]
+        return rs + [dict(episodes_to_300=None, episodes=e) for e in unsolved]
+
+    assert bw.censored_median(runs([30, 45, 60], [120, 150])) == "median 60, range 30–> 150 (unsolved seeds count as more than the episodes they ran)"
+    assert bw.censored_median(runs([30, 45], [120, 150, 160])).startswith("median > 120, range 30–> 160")
+    assert bw.censored_median(runs([30, 45], [100, 120])).startswith("median > 72.5,")  # (45 + >100) / 2
+    assert bw.censored_median(runs([40, 30, 50, 36], [])) == "median 38, range 30–50"
+    results = [_run(1, [0.0] * 5 + [310.0] * 10, 100, seed=0, task="easy"),
+               _run(1, [0.0] * 50, 100, seed=1, task="easy"), _run(1, [0.0] * 60, 100, seed=2, task="easy")]
+    assert "1/3 seeds reached 300; episodes median > 50, range 15–> 60" in bw.report(results)

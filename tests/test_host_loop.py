@@ -120,6 +120,7 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     assert trainer.store_programs() == 1  # and the steps before the first batch: one program, no updates
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert int(rows[-1]["updates"]) >= 2 * 400 - 2 * 16  # utd 2 from the first stored batch (8 transitions)
+    assert int(rows[-1]["compiled_programs"]) == 3 + 1  # reported: one per size, and the store-only step
     warm = np.array(Scripted.applied[:200])  # the training env's first 200 actions (eval runs later)
     assert np.all((warm >= [0, -2]) & (warm <= [1, 3]))
     for j, (lo, hi) in enumerate(((0.0, 1.0), (-2.0, 3.0))):  # uniform over the box: each quarter ~ 1/4
@@ -236,6 +237,23 @@ def test_presets_async_vectorization_and_clear_errors():
 
     with pytest.raises(ValueError, match="gymnasium env: it runs on the host"):
         envs.make("bipedal_walker", 2)
+
+
+def test_both_walker_presets_select_tqc_plus_with_one_shared_set_of_settings():
+    """env=bipedal_walker and env=bipedal_walker_hardcore alone give TQC+ (UTD, batch schedule, short warm-up),
+    and the two resolved configs differ only in the env's name: one shared set, as the source's."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        easy, hard, plus, paper = (OmegaConf.to_container(compose("config", overrides=o), resolve=True) for o in (
+            ["env=bipedal_walker"], ["env=bipedal_walker_hardcore"], ["env=bipedal_walker", "algo=tqc_plus"],
+            ["env=bipedal_walker", "algo=tqc"]))
+    assert easy == plus  # the preset's algorithm is tqc_plus ...
+    assert paper["utd"] != easy["utd"] and paper["warmup_steps"] != easy["warmup_steps"]  # ... and algo= still wins
+    assert easy["utd"] > 1 and easy["batch_size_start"] < easy["batch_size"]
+    assert easy.pop("env") == {**hard.pop("env"), "name": "bipedal_walker"}
+    assert easy == hard
 
 
 def test_box2d_walkers_build_without_pygame():
@@ -579,6 +597,54 @@ def test_the_random_flag_costs_the_step_no_transfer_and_no_program_of_its_own():
     assert trainer.store_programs() == 1 and trainer.compiled_programs() == {4: 1}
 
 
+def test_warm_up_actions_are_uniform_whatever_the_policy_and_come_while_the_loop_says_so(tmp_path, monkeypatch):
+    """The random flag gives uniform actions on [-1, 1] even from an actor whose every output saturates at +1
+    (so they cannot be the policy's), and the loop raises the flag exactly while fewer than `warmup_steps`
+    transitions are stored (an untrained policy's tanh-squashed actions look nearly uniform, so the histogram
+    of a run's actions alone could not tell)."""
+    import jax
+
+    from tqc_jax.config import TQCConfig
+    from tqc_jax.host_loop import HostConfig, initial_key, make_host_trainer
+    from tqc_jax.tqc import make_tqc
+
+    small = dict(n_critics=2, n_quantiles=5, n_dropped_per_critic=1, critic_hidden=(16,), actor_hidden=(16,))
+    cfg = HostConfig(batch_size=4, buffer_capacity=64)
+    trainer = make_host_trainer(3, 2, make_tqc(TQCConfig(**small), 3, 2), cfg)
+    st = trainer.init(initial_key(cfg))
+    # the output layer's bias (mean, log_std) = (+10, -5): the policy's pre-tanh mean far above 0, its std small
+    biased = jax.tree.map(lambda x: np.array([10.0, 10.0, -5.0, -5.0], np.float32) if x.shape == (4,) else x,
+                          st.agent.actor_params)
+    obs = np.random.default_rng(0).normal(size=(4000, 3)).astype(np.float32)
+    key = jax.random.key(5)
+    policy = np.asarray(trainer.first_action(biased, st.obs_stats, obs, key, False))
+    assert policy.mean() > 0.9  # the policy's actions sit at the top of the box
+    warm = np.asarray(trainer.first_action(biased, st.obs_stats, obs, key, True)).ravel()
+    assert np.all(np.abs(warm) <= 1)
+    counts = np.histogram(warm, bins=8, range=(-1, 1))[0] / warm.size
+    assert np.all(np.abs(counts - 1 / 8) < 0.02), counts  # 8,000 draws: each eighth within 2 points of 1/8
+
+    import tqc_jax.host_loop as host_loop
+
+    calls = []
+    real = host_loop.make_host_trainer
+
+    def spy(*args, **kwargs):
+        built = real(*args, **kwargs)
+
+        def step(carry, packed, random, learn_now, batch_size):
+            calls.append((int(packed[:, -1].sum()), bool(random)))  # (transitions this step stores, the flag)
+            return built.step(carry, packed, random, learn_now, batch_size)
+
+        return built._replace(step=step)
+
+    monkeypatch.setattr("tqc_jax.run.make_host_trainer", spy)
+    run(_cfg(tmp_path, "warm", "total_env_steps=120", "warmup_steps=50", "learning_starts=1000",
+             "eval_every=1000", "checkpoint_every=1000"))
+    stored = np.cumsum([c[0] for c in calls])  # transitions stored after each step: the next action's flag
+    assert [c[1] for c in calls] == list(stored < 50) and 0 < sum(stored < 50) < len(calls)
+
+
 @pytest.mark.parametrize("n", [2, 3])
 def test_host_n_step_transitions_match_a_numpy_reference_and_skip_reset_steps(n):
     """NStepPacker on the scripted env (episodes alternately terminate at t = 3 and hit the 5-step time limit;
@@ -799,6 +865,34 @@ def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_p
     assert kept[16] == kept[0] > 0
     with pytest.raises(ValueError, match="host_scan_steps=4 needs train_freq=1"):
         host_loop.HostConfig(host_scan_steps=4, train_freq=2)
+
+
+def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, monkeypatch):
+    """The 30th vector step's reward of env 1 is NaN: the run stops at once, naming that step's env step and
+    the quantity, before the row is stored; the last checkpoint kept is from before it and its policy loads."""
+    from tqc_jax import load_policy
+    from tqc_jax.checkpoint import latest
+    from tqc_jax.run import NonFiniteError
+
+    real_step = GymVectorEnv.step
+    seen = {"calls": 0, "valid": 0}
+
+    def nan_reward(self, action):
+        out = real_step(self, action)
+        seen["calls"] += 1
+        seen["valid"] += int(out["valid"].sum())  # env steps: the stored (valid) rows, 1 lane
+        if seen["calls"] == 30:
+            out["reward"] = out["reward"].copy()
+            out["reward"][1] = np.nan
+        return out
+
+    monkeypatch.setattr(GymVectorEnv, "step", nan_reward)
+    with pytest.raises(NonFiniteError) as err:
+        run(_cfg(tmp_path, "nan", "total_env_steps=200", "warmup_steps=20", "eval_every=1000", "checkpoint_every=10"))
+    assert seen["calls"] == 30 and str(err.value) == f"non-finite reward at env step {seen['valid']}; the run stopped"
+    step, path = latest(tmp_path / "nan" / "checkpoints")
+    assert 0 < step < seen["valid"]
+    assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))
 
 
 def test_host_scan_steps_auto_picks_scan_mode_only_where_it_was_measured_faster(monkeypatch):

@@ -43,6 +43,8 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [512, 1024]
     assert {"critic_loss", "eval_return_mean", "eval_return_std", "eval_length_mean"} <= set(rows[0])
+    # samples drawn per new transition: 4 vector steps x 1 update x 32 samples per 4 x 8 env steps
+    assert [float(r["replay_ratio"]) for r in rows] == [4 * 1 * 32 / (4 * 8)] * 2
     assert checkpoint.latest(run_dir / "checkpoints")[0] == 1024
     policy = load_policy(run_dir)
     action = policy(np.zeros((3, 3), np.float32))
@@ -169,6 +171,36 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypa
     assert step == 128  # 30 steps of 4-step iterations in: the checkpoint at 128 env steps was the last good one
     good = checkpoint.restore(path, _template(cfg))
     assert np.isfinite(np.asarray(good.env_state.obs)).all()
+
+
+class NaNRewardPendulum(Pendulum):
+    """The reward of the 20th step of every episode is NaN; observations stay finite."""
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        t = state.info.get("t", jnp.zeros(())) + 1
+        return state.replace(reward=jnp.where(t == 20, jnp.nan, state.reward), info=dict(state.info, t=t))
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(info=dict(state.info, t=jnp.zeros(())))
+
+
+def test_a_nan_reward_in_the_warm_up_stops_the_run_naming_its_step(tmp_path, monkeypatch):
+    """A NaN reward before learning starts leaves the losses finite (nothing learns yet) and the observations
+    too: the run still stops at the next logging point, naming the env step where the reward went NaN, and
+    the last checkpoint kept is from before it, its replay buffer finite (a later one would hold the NaN)."""
+    monkeypatch.setitem(envs._REGISTRY, "nan_reward_pendulum", lambda backend=None, **kw: NaNRewardPendulum())
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
+                                          "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
+                                 resolve=True)
+    cfg["env"]["name"] = "nan_reward_pendulum"
+    with pytest.raises(NonFiniteError, match=r"non-finite reward at env step 160;"):  # step 20 of 8 envs
+        run(cfg)
+    step, path = checkpoint.latest(tmp_path / "nan" / "checkpoints")
+    assert step == 128
+    good = checkpoint.restore(path, _template(cfg))
+    assert int(good.buffer.size) == 128 and np.isfinite(np.asarray(good.buffer.data)).all()
 
 
 def _template(cfg):

@@ -205,6 +205,8 @@ def test_evaluation_statistics_are_those_of_each_envs_first_episode():
     assert float(out["eval_return_std"]) == pytest.approx(expected.std(), rel=1e-5)
     assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())
     assert float(out["eval_length_mean"]) == pytest.approx(expected.mean())
+    assert float(out["eval_length_std"]) == pytest.approx(expected.std(), rel=1e-5)
+    assert (float(out["eval_length_min"]), float(out["eval_length_max"])) == (expected.min(), expected.max())
 
 
 class LongLived(Lifetime):

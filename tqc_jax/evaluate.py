@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "
           f"return {result['eval_return_mean']:.1f} ± {result['eval_return_std']:.1f} "
           f"[{result['eval_return_min']:.1f}, {result['eval_return_max']:.1f}], "
-          f"length {result['eval_length_mean']:.0f}")
+          f"length {result['eval_length_mean']:.0f} ± {result['eval_length_std']:.0f} "
+          f"[{result['eval_length_min']:.0f}, {result['eval_length_max']:.0f}]")
     for kind in ("html", "video"):
         if (result.get("render") or {}).get(kind):
             print(f"{kind}: {result['render'][kind]}")

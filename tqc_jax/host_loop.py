@@ -627,7 +627,8 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
         obs = step["next_obs"]
     return dict(eval_return_mean=float(np.mean(returns)), eval_return_std=float(np.std(returns)),
                 eval_return_min=float(np.min(returns)), eval_return_max=float(np.max(returns)),
-                eval_length_mean=float(np.mean(lengths)))
+                eval_length_mean=float(np.mean(lengths)), eval_length_std=float(np.std(lengths)),
+                eval_length_min=float(np.min(lengths)), eval_length_max=float(np.max(lengths)))
 
 
 def env_seeds(cfg: HostConfig, episodes: np.ndarray) -> int | list[int]:
@@ -727,6 +728,12 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     phase = dict(t_env=0.0, t_dispatch=0.0, t_wait=0.0)
     t_row = time.perf_counter()
 
+    def compiled_programs() -> int:
+        """The loop's programs compiled so far: one per batch size used (per mode), plus the store-only step
+        before learning starts (the TQC+ schedule's compile count, reported in every metrics row and at the end)."""
+        return (sum(trainer.compiled_programs().values()) + trainer.store_programs()
+                + (sum(trainer.scan_programs().values()) if trainer.scan is not None else 0))
+
     def counters(values: np.ndarray) -> jax.Array:
         return jnp.asarray(values[0] if lanes == 1 else values, jnp.int32)
 
@@ -761,6 +768,15 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         except Exception:
             interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
             raise
+        for name, key_ in (("reward", "reward"), ("observation", "next_obs")):  # before anything is stored
+            finite = np.isfinite(step[key_]).reshape(lanes * n, -1).all(axis=1)
+            if not finite.all():
+                from tqc_jax.run import NonFiniteError
+
+                at = int((lane_steps + step["valid"].reshape(lanes, n).sum(axis=1)).min())  # the step this one completes
+                bad_seeds = sorted({seeds[int(i) // n] for i in np.flatnonzero(~finite)})
+                raise NonFiniteError(f"non-finite {name} at env step {at}" + (
+                    f" in the lanes of seeds {bad_seeds}" if lanes > 1 else "") + "; the run stopped")
         if nstep is None:
             fill_packed(packed, obs, action, step, hc.reward_scale)
         else:
@@ -812,7 +828,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             row = _scalars(metrics)
         row = {**row, "env_steps": env_steps, "updates": updates,
                "episodes": int(lane_episodes.sum()), "batch_size": hc.batch_size_at(updates),
-               "wall_s": time.time() - t0}
+               "compiled_programs": compiled_programs(), "wall_s": time.time() - t0}
         span = max(time.perf_counter() - t_row, 1e-9)
         row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})
         phase = dict.fromkeys(phase, 0.0)
@@ -998,4 +1014,5 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 e.close()
             except Exception as err:  # noqa: BLE001 - must not replace the run's own outcome
                 print(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}", flush=True)
+    print(f"compiled {compiled_programs()} programs (batch sizes used: {trainer.compiled_batch_sizes()})", flush=True)
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)

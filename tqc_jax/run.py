@@ -152,6 +152,42 @@ def _scalars(metrics: dict) -> dict[str, float]:
     return out
 
 
+class _NonFiniteWatch:
+    """Each iteration's `nonfinite_at` (the env step where a reward or an observation first went non-finite in
+    it, or -1), kept on the device until the next logging point reads them: no transfer per iteration, and
+    a value that went bad between two logging points is still named with its step there."""
+
+    NAMES = ("reward", "observation")
+
+    def __init__(self, fold_every: int = 256):
+        self.pending: list[jax.Array] = []
+        self.fold_every = fold_every
+
+    def add(self, nonfinite_at: jax.Array) -> None:
+        self.pending.append(nonfinite_at)
+        if len(self.pending) >= self.fold_every:  # one small program per `fold_every` iterations bounds the list
+            self.pending = [_first_nonnegative(jnp.stack(self.pending))]
+
+    def check(self) -> None:
+        """Raise NonFiniteError naming the first env step and quantity that went non-finite since the last check."""
+        if not self.pending:
+            return
+        at = np.asarray(_first_nonnegative(jnp.stack(self.pending)))
+        self.pending = []
+        bad = [(int(s), name) for s, name in zip(at, self.NAMES) if s >= 0]
+        if bad:
+            step, name = min(bad)
+            raise NonFiniteError(f"non-finite {name} at env step {step}; the run stopped")
+
+
+@jax.jit
+def _first_nonnegative(at: jax.Array) -> jax.Array:
+    """(k, n) env steps with -1 for none -> (n,): per column the earliest step, -1 where every row has none."""
+    big = jnp.iinfo(at.dtype).max
+    first = jnp.min(jnp.where(at >= 0, at, big), axis=0)
+    return jnp.where(first == big, -1, first)
+
+
 def _check_finite(step: int, metrics: dict[str, float], obs: Any) -> None:
     for name in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):
         if name in metrics and not math.isfinite(metrics[name]):
@@ -182,8 +218,10 @@ def use_compilation_cache(path: str | None) -> None:
 def run(cfg: Any) -> Path:
     """Train as `cfg` says; return the run directory.
 
-    Non-finite losses or observations are checked at every logging point (eval or checkpoint), before
-    the checkpoint is written: the run stops with NonFiniteError and the last good checkpoint stays.
+    Non-finite losses, rewards or observations are checked at every logging point (eval or checkpoint), before
+    the checkpoint is written: the run stops with NonFiniteError and the last good checkpoint stays. A reward
+    or observation is checked at every env step (on the device, read at the logging point), so the message
+    names the env step where it first went non-finite.
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
@@ -228,16 +266,20 @@ def run(cfg: Any) -> Path:
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
     interrupt = DeferredInterrupt().install()
+    watch = _NonFiniteWatch()
     try:
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
             state, metrics = trainer.iteration(state)
+            watch.add(metrics.pop("nonfinite_at"))
             done_it = it + 1
             if progress is not None and progress.due():  # one small device sync a second at most
                 progress.show(int(state.env_steps), log.last_eval)
             if done_it % eval_every == 0 or done_it == n_iterations or done_it % checkpoint_every == 0:
                 step = int(state.env_steps)
-                row = {**_scalars(metrics), "env_steps": step, "wall_s": time.time() - t0}
+                row = {**_scalars(metrics), "env_steps": step, "replay_ratio": train_cfg.replay_ratio,
+                       "wall_s": time.time() - t0}
+                watch.check()  # before the losses: a bad reward or observation is the cause a NaN loss follows from
                 _check_finite(step, row, state.env_state.obs)
                 evaluation = None
                 if done_it % eval_every == 0 or done_it == n_iterations:

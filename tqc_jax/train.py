@@ -236,7 +236,11 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             next_obs=next_env_state.info["final_obs"],  # the true next obs, also where the env reset
         )
         episode_return = state.episode_return + next_env_state.reward
-        finished = (jnp.sum(done), jnp.sum(episode_return * done))
+        # a non-finite reward or observation this step (the run stops at its next logging point, naming it)
+        nonfinite = jnp.stack([~jnp.all(jnp.isfinite(next_env_state.reward)),
+                               ~(jnp.all(jnp.isfinite(next_env_state.obs))
+                                 & jnp.all(jnp.isfinite(next_env_state.info["final_obs"])))])
+        finished = (jnp.sum(done), jnp.sum(episode_return * done), nonfinite)
         new_state = state._replace(
             env_state=next_env_state,
             episode_return=episode_return * (1.0 - done),
@@ -258,12 +262,19 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
     def collect_steps(state: TrainState):
-        state, (transitions, (n_done, return_sum)) = jax.lax.scan(env_step, state, None, length=cfg.unroll_length)
+        start = state.env_steps
+        state, (transitions, (n_done, return_sum, nonfinite)) = jax.lax.scan(env_step, state, None,
+                                                                             length=cfg.unroll_length)
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)  # (T·num_envs, ...)
         state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
-        return state, n_done, return_sum
+        # (reward, observation): the env step after the first vector step where one was non-finite, or -1
+        step_after = start + (jnp.arange(cfg.unroll_length, dtype=start.dtype)[:, None] + 1) * cfg.num_envs
+        first = jnp.min(jnp.where(nonfinite, step_after, jnp.iinfo(start.dtype).max), axis=0)
+        nonfinite_at = jnp.where(jnp.any(nonfinite, axis=0), first, -1)
+        return state, n_done, return_sum, nonfinite_at
 
-    def learn_part(state: TrainState, n_done: jax.Array, return_sum: jax.Array) -> tuple[TrainState, dict]:
+    def learn_part(state: TrainState, n_done: jax.Array, return_sum: jax.Array,
+                   nonfinite_at: jax.Array) -> tuple[TrainState, dict]:
         key, learn_key = jax.random.split(state.key)
         learning = state.env_steps >= max(cfg.learning_starts, 1)
         # No lax.cond: the updates always run and a select keeps the old learner before learning starts.
@@ -283,6 +294,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             episodes_finished=episodes,
             episode_return=jnp.where(episodes > 0, jnp.sum(return_sum) / jnp.maximum(episodes, 1), jnp.nan),
             buffer_size=state.buffer.size,
+            nonfinite_at=nonfinite_at,  # (reward, observation); `tqc_jax.run` pops it out of the metrics rows
         )
         return state._replace(agent=agent_state, key=key), metrics
 
@@ -331,7 +343,8 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             (_, _, ret, length, _), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
         return dict(
             eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret), eval_return_min=jnp.min(ret),
-            eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length),
+            eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length), eval_length_std=jnp.std(length),
+            eval_length_min=jnp.min(length), eval_length_max=jnp.max(length),
         )
 
     return Trainer(
@@ -346,7 +359,8 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
 
 class SplitIteration:
     """The iteration as two jitted programs run one after the other (`TrainConfig.split_iteration`): `collect`
-    (env steps, buffer write, normaliser: state -> (state, episodes ended, their return sum)) and `learn`
+    (env steps, buffer write, normaliser: state -> (state, episodes ended, their return sum, where a reward or
+    observation went non-finite)) and `learn`
     ((those) -> (state, metrics)), each donating the state. It has jit's `lower` and `_cache_size`, so
     `compile_concurrently` and the trace counts treat it as one program; its `lower(...).compile()` compiles
     the two halves in two threads (XLA releases the GIL while it compiles)."""

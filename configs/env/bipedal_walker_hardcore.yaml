@@ -1,6 +1,9 @@
 # @package _global_
-# gymnasium BipedalWalkerHardcore-v3 (Box2D, CPU). Use with algo=tqc_plus: both variants share ONE set of
-# hyper-parameters (as the source did); the keys here are the loop's, not the algorithm's.
+# gymnasium BipedalWalkerHardcore-v3 (Box2D, CPU). Both variants share ONE set of
+# hyper-parameters (as the source did), algo=tqc_plus, which this preset selects (algo=... on the command line
+# still picks another); the keys here are the loop's, not the algorithm's.
+defaults:
+  - override /algo: tqc_plus
 env:
   name: bipedal_walker_hardcore
   vectorization: sync
