@@ -22,3 +22,21 @@ def test_round_trip_with_keys_and_zero_size_leaves(tmp_path):
     assert checkpoint.latest(tmp_path / "ck") == (5, path)
     with pytest.raises(ValueError, match="does not match the template state"):
         checkpoint.restore(path, dict(template, extra=jnp.ones(2)))
+
+
+def test_a_part_of_the_state_is_read_alone_from_an_abstract_template(tmp_path):
+    """restore_part reads the chosen subtrees only (keys and zero-size leaves included), from a template of
+    shapes alone (jax.eval_shape: nothing of the full state allocated); it refuses a `part` that computes."""
+    state = {"big": jnp.ones((300, 300)), "actor": {"w": jnp.arange(6.0).reshape(2, 3), "key": jax.random.key(9)},
+             "stats": (jnp.zeros((0, 2)), jnp.array(4, jnp.int32))}
+    path = checkpoint.save(tmp_path / "ck", 1, state)
+    template = jax.eval_shape(lambda: state)
+    actor, stats = checkpoint.restore_part(path, template, lambda s: (s["actor"], s["stats"]))
+    np.testing.assert_array_equal(actor["w"], state["actor"]["w"])
+    np.testing.assert_array_equal(jax.random.key_data(actor["key"]), jax.random.key_data(state["actor"]["key"]))
+    assert stats[0].shape == (0, 2) and int(stats[1]) == 4
+    with pytest.raises(ValueError, match="must select subtrees"):
+        checkpoint.restore_part(path, template, lambda s: s["actor"]["w"] + 1)
+    wrong = jax.eval_shape(lambda: dict(state, actor=dict(state["actor"], w=jnp.ones((3, 3)))))
+    with pytest.raises(ValueError, match="array 1 has shape"):
+        checkpoint.restore_part(path, wrong, lambda s: s["actor"]["w"])

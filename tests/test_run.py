@@ -263,7 +263,7 @@ def test_brax_html_render(tmp_path):
     assert np.ptp(frames[0]) > 0 and any(np.any(f != frames[0]) for f in frames[1:])  # a scene, and it moves
 
 
-def test_checkpoints_without_the_buffer_resume_and_load(tmp_path):
+def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
     first = run(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false", "total_env_steps=512"))
     step, path = checkpoint.latest(first / "checkpoints")
     assert step == 512
@@ -282,6 +282,15 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path):
     run(cfg)  # continues to 1024 with an empty buffer
     assert checkpoint.latest(first / "checkpoints")[0] == 1024
     assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)
+    # load_policy reads the actor and normaliser alone (no full restore), with the same actions
+    obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)
+    expected = np.asarray(trainer.policy(full.agent.actor_params, full.obs_stats, obs))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("load_policy must not restore the whole state")
+
+    monkeypatch.setattr(checkpoint, "restore", refuse)
+    np.testing.assert_array_equal(np.asarray(load_policy(with_buffer)(obs)), expected)
 
 
 class _FakeAccelerator:

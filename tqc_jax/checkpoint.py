@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +60,52 @@ def restore(path: str | Path, template: Any) -> Any:
         value = jnp.asarray(flat[f"{i:05d}"]) if raw[i].size > 0 else jnp.zeros(raw[i].shape, raw[i].dtype)
         restored.append(jax.random.wrap_key_data(value, impl=jax.random.key_impl(x)) if _is_key(x) else value)
     return jax.tree.unflatten(treedef, restored)
+
+
+def _key_impl(leaf: Any) -> Any:
+    """The PRNG implementation of a key leaf, concrete or abstract (a ShapeDtypeStruct of a key dtype)."""
+    return jax.random.key_impl(leaf) if isinstance(leaf, jax.Array) else leaf.dtype._impl
+
+
+def restore_part(path: str | Path, template: Any, part: Callable[[Any], Any]) -> Any:
+    """Only `part(template)` of a checkpoint written by `save` from a state shaped as `template`, e.g.
+    `part=lambda s: (s.agent.actor_params, s.obs_stats)` for a policy: the rest (the replay buffer, critics,
+    optimiser states) is never read. `template` may be abstract (`jax.eval_shape(trainer.init, key)`), so
+    nothing of the full state is allocated either. `part` must only pick subtrees (attribute access,
+    indexing, tuples): it is applied to the template's tree of leaf markers to find which leaves to read."""
+    leaves, treedef = jax.tree.flatten(template)
+    message = "restore_part: `part` must select subtrees of the state, not compute on its leaves"
+    try:
+        selected = part(jax.tree.unflatten(treedef, [_Leaf(i) for i in range(len(leaves))]))
+    except TypeError as err:
+        raise ValueError(message) from err
+    picked = jax.tree.leaves(selected)
+    if not all(isinstance(x, _Leaf) for x in picked):
+        raise ValueError(message)
+    numbers = [x.number for x in picked]
+    raw = {i: jax.eval_shape(jax.random.key_data, leaves[i]) if _is_key(leaves[i])
+           else jax.ShapeDtypeStruct(np.shape(leaves[i]), leaves[i].dtype) for i in numbers}
+    wanted = {f"{i:05d}": spec for i, spec in raw.items() if np.prod(spec.shape) > 0}
+    restore_args = {k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=spec.dtype) for k, spec in wanted.items()}
+    flat = ocp.PyTreeCheckpointer().restore(Path(path).resolve(), args=ocp.args.PyTreeRestore(
+        item=wanted, restore_args=restore_args, partial_restore=True))
+    values = []
+    for i in numbers:
+        value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in wanted else jnp.zeros(raw[i].shape, raw[i].dtype)
+        if value.shape != raw[i].shape:
+            raise ValueError(f"checkpoint {path}: array {i} has shape {value.shape}, this configuration's state "
+                             f"has {raw[i].shape}: it was saved with other settings")
+        values.append(jax.random.wrap_key_data(value, impl=_key_impl(leaves[i])) if _is_key(leaves[i]) else value)
+    return jax.tree.unflatten(jax.tree.structure(selected), values)
+
+
+class _Leaf:
+    """A leaf's number in the flattened template; no arithmetic, so a `part` that computes fails."""
+
+    __slots__ = ("number",)
+
+    def __init__(self, number: int):
+        self.number = number
 
 
 def latest(directory: str | Path) -> tuple[int, Path] | None:

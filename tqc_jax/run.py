@@ -568,14 +568,28 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
 
 def load_policy(run_dir: str | Path, lane: int = 0):
     """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
-    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`)."""
+    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). Reads the actor and the
+    observation normaliser alone: the replay buffer and critics in the checkpoint are neither read nor
+    allocated (a 1M-transition humanoid buffer is gigabytes)."""
     from omegaconf import OmegaConf
 
     run_dir = Path(run_dir)
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     trainer, train_cfg, _ = build(cfg)
-    _, state = load_state(run_dir, cfg, trainer, train_cfg, lane)
-    actor_params, stats = state.agent.actor_params, state.obs_stats
+    found = checkpoint.latest(run_dir / "checkpoints")
+    if found is None:
+        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
+    if isinstance(train_cfg, HostConfig):
+        host_loop.check_lane(lane, train_cfg)
+    elif lane != 0:
+        raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
+    # the state's shapes only (no buffer allocated), and only the actor and the normaliser read from disk
+    template = jax.eval_shape(trainer.init, initial_key(train_cfg))
+    if not cfg.get("checkpoint_buffer", True):
+        template = template._replace(buffer=None)  # as `save_state` wrote it
+    actor_params, stats = checkpoint.restore_part(found[1], template, lambda s: (s.agent.actor_params, s.obs_stats))
+    if isinstance(train_cfg, HostConfig):
+        actor_params, stats = host_loop.lane((actor_params, stats), lane, train_cfg)
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
 
