@@ -99,6 +99,18 @@ def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
     assert (run_dir / "metrics.csv").read_text() == before  # nothing appended, nothing overwritten
 
 
+def test_values_the_loop_rounds_to_whole_iterations_are_named():
+    from tqc_jax.run import rounding_notes
+
+    assert rounding_notes({"total_env_steps": 1024, "eval_every": 512, "checkpoint_every": 1024}, 32) == []
+    notes = rounding_notes({"total_env_steps": 5_000_000, "eval_every": 1000, "checkpoint_every": 100}, 512)
+    assert notes == [
+        "note: total_env_steps=5000000 is not a multiple of num_envs x unroll_length = 512: the run takes 5000192 env steps",
+        "note: eval_every=1000 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead",
+        "note: checkpoint_every=100 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead"]
+    assert 5_000_192 == -(-5_000_000 // 512) * 512 and 1000 // 512 * 512 == 512
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)

@@ -262,6 +262,8 @@ def run(cfg: Any) -> Path:
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
     print(f"run_dir {run_dir}: {n_iterations} iterations of {per_iteration} env steps, "
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
+    for line in rounding_notes(cfg, per_iteration):
+        print(line, flush=True)
     t0 = time.time()
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
@@ -299,6 +301,24 @@ def run(cfg: Any) -> Path:
         log.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
+
+
+def rounding_notes(cfg: dict, per_iteration: int) -> list[str]:
+    """What the on-device loop rounds: it runs whole iterations of `per_iteration` = num_envs × unroll_length
+    env steps, so total_env_steps rounds up, and eval_every / checkpoint_every to whole iterations (down, at
+    least one). One line per key whose value is not a multiple, naming the value the run uses instead."""
+    notes = []
+    total = int(cfg.get("total_env_steps", 0))
+    if total % per_iteration:
+        notes.append(f"note: total_env_steps={total} is not a multiple of num_envs x unroll_length = {per_iteration}: "
+                     f"the run takes {math.ceil(total / per_iteration) * per_iteration} env steps")
+    for key, default in (("eval_every", 10_000), ("checkpoint_every", 50_000)):
+        value = int(cfg.get(key, default))
+        if value % per_iteration:
+            used = max(value // per_iteration, 1) * per_iteration
+            notes.append(f"note: {key}={value} is not a multiple of num_envs x unroll_length = {per_iteration}: "
+                         f"every {used} env steps instead")
+    return notes
 
 
 class _MetricsLog:
