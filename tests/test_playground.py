@@ -20,8 +20,19 @@ CHEAP = "CartpoleBalance"  # the fastest MJX compile of the suite on a CPU (one 
 
 @pytest.fixture(scope="module")
 def cartpole():
-    """(env, jitted reset, jitted step): one compile of each for the module."""
-    env = envs.make("playground", 2, task=CHEAP, episode_length=3)
+    """(env, jitted reset, jitted step): one compile of each for the module. Built offline: any socket
+    connection or subprocess (Playground git-clones mujoco_menagerie for other families) fails the build."""
+    import socket
+    import subprocess
+
+    def offline(*args, **kwargs):
+        raise AssertionError("the DM Control Suite must build offline: a network connection or a subprocess was tried")
+
+    with pytest.MonkeyPatch.context() as mp:
+        for target, name in ((socket.socket, "connect"), (socket, "create_connection"), (subprocess, "Popen"),
+                             (subprocess, "run")):
+            mp.setattr(target, name, offline)
+        env = envs.make("playground", 2, task=CHEAP, episode_length=3)  # the task's model files load here
     return env, jax.jit(env.reset), jax.jit(env.step)
 
 
