@@ -294,7 +294,7 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
     run(cfg)  # continues to 1024 with an empty buffer
     assert checkpoint.latest(first / "checkpoints")[0] == 1024
     assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)
-    # load_policy reads the actor and normaliser alone (no full restore), with the same actions
+    # load_policy (and evaluate) read the agent and normaliser alone (no full restore), with the same actions
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)
     expected = np.asarray(trainer.policy(full.agent.actor_params, full.obs_stats, obs))
 

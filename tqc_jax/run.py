@@ -15,7 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -570,9 +570,19 @@ def initial_key(train_cfg: Any) -> jax.Array:
     return jax.random.key(train_cfg.seed)
 
 
-def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0) -> tuple[int, Any]:
-    """(step, state) of a run's newest checkpoint; of a host run with lanes, lane `lane`'s state (the
-    run of seed `seed + lane`), shaped as a one-seed run's."""
+class LoadedAgent(NamedTuple):
+    """What evaluation and inference need of a checkpoint: the agent (actor, critics, α, optimisers) and the
+    observation normaliser; the rest (the replay buffer above all) stays on disk."""
+
+    agent: Any
+    obs_stats: Any
+
+
+def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0) -> tuple[int, LoadedAgent]:
+    """(step, agent and normaliser) of a run's newest checkpoint; of a host run with lanes, lane `lane`'s
+    (the run of seed `seed + lane`), shaped as a one-seed run's. Read with `checkpoint.restore_part` against
+    the state's shapes alone: the replay buffer (gigabytes for a 1M-transition humanoid) is neither read
+    nor allocated."""
     found = checkpoint.latest(run_dir / "checkpoints")
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
@@ -580,36 +590,26 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
         host_loop.check_lane(lane, train_cfg)  # an invalid lane fails before the restore
     elif lane != 0:
         raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
-    state = restore_state(found[1], trainer.init(initial_key(train_cfg)), cfg)
+    template = jax.eval_shape(trainer.init, initial_key(train_cfg))
+    if not cfg.get("checkpoint_buffer", True):
+        template = template._replace(buffer=None)  # as `save_state` wrote it
+    loaded = LoadedAgent(*checkpoint.restore_part(found[1], template, lambda s: (s.agent, s.obs_stats)))
     if isinstance(train_cfg, HostConfig):
-        state = host_loop.lane(state, lane, train_cfg)
-    return found[0], state
+        loaded = LoadedAgent(*host_loop.lane(tuple(loaded), lane, train_cfg))
+    return found[0], loaded
 
 
 def load_policy(run_dir: str | Path, lane: int = 0):
     """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
-    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). Reads the actor and the
-    observation normaliser alone: the replay buffer and critics in the checkpoint are neither read nor
-    allocated (a 1M-transition humanoid buffer is gigabytes)."""
+    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). The replay buffer in
+    the checkpoint is neither read nor allocated (`load_state`)."""
     from omegaconf import OmegaConf
 
     run_dir = Path(run_dir)
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     trainer, train_cfg, _ = build(cfg)
-    found = checkpoint.latest(run_dir / "checkpoints")
-    if found is None:
-        raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
-    if isinstance(train_cfg, HostConfig):
-        host_loop.check_lane(lane, train_cfg)
-    elif lane != 0:
-        raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
-    # the state's shapes only (no buffer allocated), and only the actor and the normaliser read from disk
-    template = jax.eval_shape(trainer.init, initial_key(train_cfg))
-    if not cfg.get("checkpoint_buffer", True):
-        template = template._replace(buffer=None)  # as `save_state` wrote it
-    actor_params, stats = checkpoint.restore_part(found[1], template, lambda s: (s.agent.actor_params, s.obs_stats))
-    if isinstance(train_cfg, HostConfig):
-        actor_params, stats = host_loop.lane((actor_params, stats), lane, train_cfg)
+    _, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
+    actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
 
