@@ -16,8 +16,15 @@ from envs.pendulum import Pendulum
 from envs.playground_envs import dm_control_suite_tasks, make_playground
 from envs.wrappers import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
+def _pendulum(backend: str | None = None, **kwargs: Any) -> Pendulum:
+    if backend is not None:  # pure JAX, one implementation: a backend asked for would be silently ignored
+        raise ValueError(f"env.backend={backend!r} is invalid for env=pendulum: it is pure JAX with no "
+                         "simulator backends (leave env.backend null)")
+    return Pendulum(**kwargs)
+
+
 _REGISTRY: dict[str, Callable[..., Any]] = {
-    "pendulum": lambda backend=None, **kw: Pendulum(**kw),
+    "pendulum": _pendulum,
     "auv": lambda backend=None, **kw: AUV(backend=backend, **kw),  # 6-DOF BlueROV2-Heavy-like vehicle
     **{name: (lambda name: lambda backend=None, **kw: make_brax(name, backend, **kw))(name) for name in BRAX_ENVS},
     "playground": make_playground,  # MuJoCo Playground (DM Control Suite, MJX): task=... picks the env

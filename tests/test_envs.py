@@ -112,6 +112,8 @@ def test_bad_wrapper_settings():
         envs.make("pendulum", 0)
     with pytest.raises(ValueError, match="env.backend='physx'"):
         envs.make("ant", 2, backend="physx")
+    with pytest.raises(ValueError, match="env.backend='mjx' is invalid for env=pendulum: it is pure JAX"):
+        envs.make("pendulum", 2, backend="mjx")  # not silently ignored
 
 
 def _brax_builds_and_steps(name, backend):
