@@ -27,7 +27,8 @@ def scripted_trainer(**overrides):
 
 
 def test_buffer_gets_true_final_obs_and_discounts():
-    cfg, trainer = scripted_trainer()
+    """... and reward_scale (2.5 here) scales the stored rewards, not the episode returns reported."""
+    cfg, trainer = scripted_trainer(reward_scale=2.5)
     state = trainer.init(jax.random.key(0))
     for _ in range(6):
         state, metrics = trainer.iteration(state)
@@ -44,8 +45,13 @@ def test_buffer_gets_true_final_obs_and_discounts():
     assert terminated.any() and truncated.any()
     np.testing.assert_array_equal(discount[terminated], 0.0)
     np.testing.assert_array_equal(discount[~terminated], 1.0)  # truncations bootstrap
-    np.testing.assert_array_equal(np.asarray(data.reward)[:n], next_obs[:, 0])
+    np.testing.assert_array_equal(np.asarray(data.reward)[:n], 2.5 * next_obs[:, 0])  # the env's reward: its step
     assert float(metrics["episodes_finished"]) > 0
+    # the last iteration's episodes: one ending at step L returned 1 + ... + L, unscaled
+    last = slice(n - cfg.env_steps_per_iteration, n)
+    lengths = next_obs[last, 0][(terminated | truncated)[last]]
+    assert len(lengths) == int(metrics["episodes_finished"])
+    assert float(metrics["episode_return"]) == pytest.approx(np.mean(lengths * (lengths + 1) / 2))
 
 
 def test_iteration_compiles_once_and_learns_after_learning_starts():
