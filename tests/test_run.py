@@ -2,6 +2,7 @@
 
 import csv
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -37,7 +38,9 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}"],
                             capture_output=True, text=True, timeout=600, cwd=REPO)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "eval return" in result.stdout
+    # the progress bar's line at the end: steps of the total, steps/s, the latest eval return, the ETA (0 s left)
+    bars = re.findall(r"\] +([\d,]+)/([\d,]+) +([\d,]+) steps/s +eval return (-?[\d,.]+) +ETA ([\d,]+) s", result.stdout)
+    assert bars and bars[-1][0] == bars[-1][1] == "1,024" and bars[-1][4] == "0", result.stdout[-2000:]
     assert (run_dir / "config.yaml").exists() and list((run_dir / "tb").iterdir())
     assert (run_dir / "learning_curve.png").stat().st_size > 10_000
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
