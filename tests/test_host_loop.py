@@ -159,6 +159,12 @@ def test_resume_continues_the_episode_count_and_the_metrics(tmp_path):
     assert numbers == list(range(1, len(numbers) + 1)) and len(numbers) > len(episodes_before)
     kept = [r for r in episodes_before if int(r["env_steps"]) <= resumed_at]
     assert episodes[:len(kept)] == kept and int(episodes[len(kept)]["env_steps"]) > resumed_at
+    # the scripted env pays 1 a step, its episodes last 3 (terminated) or 5 (time limit) steps: each row's return
+    # is its length, and the last-10 mean is that of the file's own returns, across the resume too
+    returns = np.array([float(r["return"]) for r in episodes])
+    assert set(returns) == {3.0, 5.0} and all(float(r["return"]) == float(r["length"]) for r in episodes)
+    np.testing.assert_allclose([float(r["return_mean_last_10"]) for r in episodes],
+                               [returns[max(0, i - 9):i + 1].mean() for i in range(len(returns))])
     metrics = list(csv.DictReader((first / "metrics.csv").open()))
     steps = [int(r["env_steps"]) for r in metrics]
     assert steps == sorted(set(steps)) and steps[0] < 300 < steps[-1] and steps[-1] >= 600
@@ -215,12 +221,18 @@ def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path):
 def test_presets_async_vectorization_and_clear_errors():
     from envs.gym_envs import make_gym
 
-    cheetah = make_gym("halfcheetah_v5", 2)  # a MuJoCo v5 task of the TQC paper, on the CPU
-    assert (cheetah.observation_size, cheetah.action_size) == (17, 6)
-    cheetah.reset(seed=0)
-    step = cheetah.step(np.zeros((2, 6)))
-    assert step["valid"].all() and np.isfinite(step["reward"]).all()
-    cheetah.close()
+    for name, env_id in (("humanoid_v5", "Humanoid-v5"), ("walker2d_v5", "Walker2d-v5"),
+                         ("halfcheetah_v5", "HalfCheetah-v5"), ("ant_v5", "Ant-v5"), ("hopper_v5", "Hopper-v5")):
+        reference = gym.make(env_id)  # the MuJoCo v5 tasks of the TQC paper, on the CPU: gymnasium's own spaces
+        sizes = (reference.observation_space.shape[0], reference.action_space.shape[0])
+        reference.close()
+        env = make_gym(name, 2)
+        assert (env.observation_size, env.action_size) == sizes, name
+        env.reset(seed=0)
+        step = env.step(np.zeros((2, sizes[1])))
+        assert step["valid"].all() and np.isfinite(step["reward"]).all() and step["next_obs"].shape == (2, sizes[0])
+        env.close()
+    assert sizes == (11, 3)  # Hopper-v5, as gymnasium documents it
     pendulum = make_gym("gym", 2, id="Pendulum-v1", vectorization="async")  # one process per env
     assert pendulum.reset(seed=0).shape == (2, 3)
     assert pendulum.step(np.ones((2, 1)))["next_obs"].shape == (2, 3)
