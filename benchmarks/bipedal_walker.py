@@ -209,17 +209,21 @@ def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None
 
 def censored_median(runs: list[dict]) -> str:
     """Median and range of episodes to 300 over every seed, the unsolved ones included: a seed that did not
-    reach 300 within its E episodes took more than E, and counts as slower than every solved seed. Where the
-    median falls on such a seed it is given as a lower bound ("> E"), never as the median of the solved alone."""
-    keyed = sorted(((r["episodes_to_300"], False) if r["episodes_to_300"] is not None else (r["episodes"], True)
-                    for r in runs), key=lambda v: (v[1], v[0]))  # solved first (ascending), then the unsolved
-    n = len(keyed)
-    middle = keyed[(n - 1) // 2: n // 2 + 1]  # one element (n odd) or two (n even)
-    bound = np.mean([e for e, _ in middle])  # the median itself, or (an unsolved seed among `middle`) a lower bound
-    median = f"> {bound:g}" if any(censored for _, censored in middle) else f"{bound:g}"
-    low, high = keyed[0], keyed[-1]
-    return (f"median {median}, range {'> ' if low[1] else ''}{low[0]}–{'> ' if high[1] else ''}{high[0]}"
-            + (" (unsolved seeds count as more than the episodes they ran)" if high[1] else ""))
+    reach 300 within its E episodes took more than E. Each seed is placed at its value (E for the unsolved);
+    raising the unsolved ones to their unknown true values can only raise the order statistics, so where an
+    unsolved seed sits at or below the middle the median is given as a lower bound ("> m"), never as the
+    median of the solved alone; likewise the range's ends."""
+    vals = sorted(((r["episodes_to_300"], False) if r["episodes_to_300"] is not None else (r["episodes"], True)
+                   for r in runs), key=lambda v: (v[0], v[1]))  # at a tie the solved seed comes first
+    n = len(vals)
+    lo, hi = (n - 1) // 2, n // 2
+    bound = (vals[lo][0] + vals[hi][0]) / 2
+    median = f"> {bound:g}" if any(censored for _, censored in vals[:hi + 1]) else f"{bound:g}"
+    low = f"{'> ' if vals[0][1] else ''}{vals[0][0]}"
+    top = vals[-1][0]
+    high = f"> {top}" if vals[-1][1] else (f"≥ {top}" if any(c for _, c in vals) else f"{top}")
+    return (f"median {median}, range {low}–{high}"
+            + (" (unsolved seeds count as more than the episodes they ran)" if any(c for _, c in vals) else ""))
 
 
 def report(results: list[dict]) -> str:

@@ -3,7 +3,8 @@
 The whole `learn`-style loop is timed (policy on the observation, env step on the host, store the
 transition, one gradient update per env step), in its steady state: each library first runs
 `--warm` env steps (compilation, warm-up), then `--steps` more are timed; updates/s = updates done in
-the timed part / its wall time. Same networks for all: actor 2x256, M = 25 atoms, d = 2 per critic;
+the timed part / its wall time (our loop's evaluations inside it taken out, by their `eval_s`; the peers
+run none). Same networks for all: actor 2x256, M = 25 atoms, d = 2 per critic;
 (a) N = 5 critics 3x512 (the paper), (b) N = 2 critics 2x256. Batch 256, learning from step 256.
 SBX 0.28 builds two critics whatever `n_critics` says (see BENCHMARKS.md), so (a) there is not the
 same network. Our rows also split the loop's wall time (its last logging span, evaluation left out)
@@ -72,9 +73,12 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     first = next(r for r in rows if int(r["env_steps"]) >= warm)
     last = rows[-1]
-    # eval time at the first row is outside the window: wall_s is written before the eval runs
-    dt = float(last["wall_s"]) - float(first["wall_s"])
-    evals = [r for r in rows if r.get("eval_return_mean") not in (None, "") and int(r["env_steps"]) > int(first["env_steps"])]
+    # a row's wall_s is written before its evaluation runs: the evaluations of the rows from `first` up to (not
+    # including) `last` fall inside the window; their time (eval_s) is taken out, so the figure is the loop's
+    evals = [r for r in rows if r.get("eval_s") not in (None, "")
+             and int(first["env_steps"]) <= int(r["env_steps"]) < int(last["env_steps"])]
+    eval_s = sum(float(r["eval_s"]) for r in evals)
+    dt = float(last["wall_s"]) - float(first["wall_s"]) - eval_s
     dsteps = int(last["env_steps"]) - int(first["env_steps"])
     dupd = int(last["updates"]) - int(first["updates"])
     # the host loop's own split of its last logging span: host simulators / dispatch / wait for the action
@@ -83,6 +87,7 @@ def child_ours(cfg: str, num_envs: int, warm: int, steps: int, out: Path, lanes:
     return dict(impl="tqc_jax host loop" + (f" [{variant}]" if variant != "default" else ""), cfg=cfg, num_envs=num_envs, lanes=lanes, train_freq=train_freq,
                 updates_per_s=dupd / dt,
                 env_steps_per_s=dsteps / dt, timed_env_steps=dsteps, timed_s=dt, evals_in_window=len(evals),
+                eval_s_taken_out=eval_s,
                 **shares)
 
 

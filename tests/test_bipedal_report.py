@@ -94,6 +94,9 @@ def test_the_easy_median_counts_the_seeds_that_never_reached_300():
     assert bw.censored_median(runs([30, 45], [120, 150, 160])).startswith("median > 120, range 30–> 160")
     assert bw.censored_median(runs([30, 45], [100, 120])).startswith("median > 72.5,")  # (45 + >100) / 2
     assert bw.censored_median(runs([40, 30, 50, 36], [])) == "median 38, range 30–50"
+    # an unsolved seed cut short before a slow solved one: it sits at its E, not after every solved seed
+    assert bw.censored_median(runs([100, 500], [200])).startswith("median > 200, range 100–≥ 500")
+    assert bw.censored_median(runs([500], [50, 200])).startswith("median > 200, range > 50–≥ 500")
     results = [_run(1, [0.0] * 5 + [310.0] * 10, 100, seed=0, task="easy"),
                _run(1, [0.0] * 50, 100, seed=1, task="easy"), _run(1, [0.0] * 60, 100, seed=2, task="easy")]
     assert "1/3 seeds reached 300; episodes median > 50, range 15–> 60" in bw.report(results)

@@ -38,5 +38,9 @@ def test_a_part_of_the_state_is_read_alone_from_an_abstract_template(tmp_path):
     with pytest.raises(ValueError, match="must select subtrees"):
         checkpoint.restore_part(path, template, lambda s: s["actor"]["w"] + 1)
     wrong = jax.eval_shape(lambda: dict(state, actor=dict(state["actor"], w=jnp.ones((3, 3)))))
-    with pytest.raises(ValueError, match="array 1 has shape"):
+    with pytest.raises(ValueError, match=r"first difference at array 1 \(saved \(2, 3\), template \(3, 3\)\)"):
         checkpoint.restore_part(path, wrong, lambda s: s["actor"]["w"])
+    # another layout whose selected leaf has the same number and shape: refused too, not read from another array
+    shifted = jax.eval_shape(lambda: dict(state, actor=dict(state["actor"], extra=jnp.ones(2))))
+    with pytest.raises(ValueError, match="holds 4 arrays, the template 5"):  # zero-size leaves are not saved
+        checkpoint.restore_part(path, shifted, lambda s: s["stats"])

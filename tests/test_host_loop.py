@@ -212,7 +212,7 @@ def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path):
     episodes = list(csv.DictReader((run_dir / "episodes.csv").open()))
     assert len(episodes) in (5, 6)  # two envs: both may end an episode in the last step
     last = list(csv.DictReader((run_dir / "metrics.csv").open()))[-1]
-    assert int(last["episodes"]) == len(episodes) and last["eval_return_mean"] != ""
+    assert int(last["episodes"]) == len(episodes) and last["eval_return_mean"] != "" and float(last["eval_s"]) > 0
     assert checkpoint.latest(run_dir / "checkpoints")[0] == int(last["env_steps"]) < 100
     shares = [float(last[k]) for k in ("env_share", "dispatch_share", "wait_share")]  # where the loop's time went
     assert all(0 < x < 1 for x in shares) and sum(shares) <= 1

@@ -126,7 +126,6 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
         "note: total_env_steps=5000000 is not a multiple of num_envs x unroll_length = 512: the run takes 5000192 env steps",
         "note: eval_every=1000 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead",
         "note: checkpoint_every=100 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead"]
-    assert 5_000_192 == -(-5_000_000 // 512) * 512 and 1000 // 512 * 512 == 512
 
 
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
@@ -231,6 +230,36 @@ def test_a_nan_reward_in_the_warm_up_stops_the_run_naming_its_step(tmp_path, mon
     assert step == 128
     good = checkpoint.restore(path, _template(cfg))
     assert int(good.buffer.size) == 128 and np.isfinite(np.asarray(good.buffer.data)).all()
+
+
+def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, monkeypatch):
+    """Ctrl-C between logging points, after a reward went NaN: the interrupt's checkpoint would store it, so the
+    run stops on the NaN instead and the last periodic checkpoint stays the good one."""
+    import tqc_jax.run as run_module
+
+    monkeypatch.setitem(envs._REGISTRY, "nan_reward_pendulum", lambda backend=None, **kw: NaNRewardPendulum())
+    real = run_module.compile_concurrently
+
+    def interrupted_at_call_7(*args, **kwargs):  # 32 env steps a call: the NaN at 160 (call 5), Ctrl-C at 224
+        trainer = real(*args, **kwargs)
+        calls = {"n": 0}
+
+        def iteration(state):
+            calls["n"] += 1
+            if calls["n"] == 7:
+                raise KeyboardInterrupt
+            return trainer.iteration(state)
+
+        return trainer._replace(iteration=iteration)
+
+    monkeypatch.setattr(run_module, "compile_concurrently", interrupted_at_call_7)
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
+                                          "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
+                                 resolve=True)
+    cfg["env"]["name"] = "nan_reward_pendulum"
+    with pytest.raises(NonFiniteError, match=r"non-finite reward at env step 160;"):
+        run(cfg)
+    assert checkpoint.latest(tmp_path / "nan" / "checkpoints")[0] == 128
 
 
 def _template(cfg):

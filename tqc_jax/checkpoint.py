@@ -83,18 +83,26 @@ def restore_part(path: str | Path, template: Any, part: Callable[[Any], Any]) ->
     if not all(isinstance(x, _Leaf) for x in picked):
         raise ValueError(message)
     numbers = [x.number for x in picked]
-    raw = {i: jax.eval_shape(jax.random.key_data, leaves[i]) if _is_key(leaves[i])
-           else jax.ShapeDtypeStruct(np.shape(leaves[i]), leaves[i].dtype) for i in numbers}
-    wanted = {f"{i:05d}": spec for i, spec in raw.items() if np.prod(spec.shape) > 0}
+    raw = {i: jax.eval_shape(jax.random.key_data, leaf) if _is_key(leaf)
+           else jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype) for i, leaf in enumerate(leaves)}
+    # the checkpoint must hold the template's whole state (reading by leaf number would otherwise hand back
+    # another array's values where the layouts differ): the same arrays, with the same shapes, as `restore` checks
+    meta = ocp.PyTreeCheckpointer().metadata(Path(path).resolve()).item_metadata
+    saved = {k: tuple(v.shape) for k, v in (meta.tree if hasattr(meta, "tree") else meta).items()}
+    expected = {f"{i:05d}": tuple(spec.shape) for i, spec in raw.items() if np.prod(spec.shape) > 0}
+    if saved != expected:
+        differ = sorted(k for k in set(saved) | set(expected) if saved.get(k) != expected.get(k))
+        raise ValueError(f"checkpoint {path} does not match the template state: it holds {len(saved)} arrays, the "
+                         f"template {len(expected)}; first difference at array {int(differ[0])} (saved "
+                         f"{saved.get(differ[0])}, template {expected.get(differ[0])}): it was saved with other "
+                         "settings (network sizes, buffer_capacity, checkpoint_buffer, num_envs or num_seeds)")
+    wanted = {f"{i:05d}": raw[i] for i in numbers if np.prod(raw[i].shape) > 0}
     restore_args = {k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=spec.dtype) for k, spec in wanted.items()}
     flat = ocp.PyTreeCheckpointer().restore(Path(path).resolve(), args=ocp.args.PyTreeRestore(
         item=wanted, restore_args=restore_args, partial_restore=True))
     values = []
     for i in numbers:
         value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in wanted else jnp.zeros(raw[i].shape, raw[i].dtype)
-        if value.shape != raw[i].shape:
-            raise ValueError(f"checkpoint {path}: array {i} has shape {value.shape}, this configuration's state "
-                             f"has {raw[i].shape}: it was saved with other settings")
         values.append(jax.random.wrap_key_data(value, impl=_key_impl(leaves[i])) if _is_key(leaves[i]) else value)
     return jax.tree.unflatten(jax.tree.structure(selected), values)
 

@@ -773,8 +773,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             if not finite.all():
                 from tqc_jax.run import NonFiniteError
 
-                at = int((lane_steps + step["valid"].reshape(lanes, n).sum(axis=1)).min())  # the step this one completes
-                bad_seeds = sorted({seeds[int(i) // n] for i in np.flatnonzero(~finite)})
+                bad_lanes = sorted({int(i) // n for i in np.flatnonzero(~finite)})
+                # the env step this vector step completes, counted as the failing lane's own episodes.csv counts it
+                at = min(int(lane_steps[s] + step["valid"].reshape(lanes, n)[s].sum()) for s in bad_lanes)
+                bad_seeds = [seeds[s] for s in bad_lanes]
                 raise NonFiniteError(f"non-finite {name} at env step {at}" + (
                     f" in the lanes of seeds {bad_seeds}" if lanes > 1 else "") + "; the run stopped")
         if nstep is None:
@@ -844,8 +846,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         _check_finite(env_steps, row, obs)
         agent_state, _, stats, _ = carry
         if env_steps >= next_eval or finished:
+            t_e = time.perf_counter()
             results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
                                 eval_seed + s + env_steps) for s in range(lanes)]
+            row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
             row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
             if lanes > 1:
                 row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})

@@ -294,6 +294,10 @@ def run(cfg: Any) -> Path:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
         log.close()
+        # a reward or observation gone non-finite since the last logging point must not reach a checkpoint:
+        # the run then stops on that (NonFiniteError) and the last periodic checkpoint stays the good one
+        watch.check()
+        _check_finite(int(state.env_steps), {}, state.env_state.obs)
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
         raise
     finally:
