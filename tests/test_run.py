@@ -122,10 +122,8 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
 
     assert rounding_notes({"total_env_steps": 1024, "eval_every": 512, "checkpoint_every": 1024}, 32) == []
     notes = rounding_notes({"total_env_steps": 5_000_000, "eval_every": 1000, "checkpoint_every": 100}, 512)
-    assert notes == [
-        "note: total_env_steps=5000000 is not a multiple of num_envs x unroll_length = 512: the run takes 5000192 env steps",
-        "note: eval_every=1000 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead",
-        "note: checkpoint_every=100 is not a multiple of num_envs x unroll_length = 512: every 512 env steps instead"]
+    assert notes == ["note: whole iterations of num_envs x unroll_length = 512 env steps: total_env_steps "
+                     "5,000,000 -> 5,000,192, eval_every 1,000 -> 512, checkpoint_every 100 -> 512"]
 
 
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):

@@ -310,19 +310,18 @@ def run(cfg: Any) -> Path:
 def rounding_notes(cfg: dict, per_iteration: int) -> list[str]:
     """What the on-device loop rounds: it runs whole iterations of `per_iteration` = num_envs × unroll_length
     env steps, so total_env_steps rounds up, and eval_every / checkpoint_every to whole iterations (down, at
-    least one). One line per key whose value is not a multiple, naming the value the run uses instead."""
-    notes = []
+    least one). One line naming each key that is not a multiple and the value the run uses instead (none
+    where all are multiples)."""
+    changed = []
     total = int(cfg.get("total_env_steps", 0))
     if total % per_iteration:
-        notes.append(f"note: total_env_steps={total} is not a multiple of num_envs x unroll_length = {per_iteration}: "
-                     f"the run takes {math.ceil(total / per_iteration) * per_iteration} env steps")
+        changed.append(f"total_env_steps {total:,} -> {math.ceil(total / per_iteration) * per_iteration:,}")
     for key, default in (("eval_every", 10_000), ("checkpoint_every", 50_000)):
         value = int(cfg.get(key, default))
         if value % per_iteration:
-            used = max(value // per_iteration, 1) * per_iteration
-            notes.append(f"note: {key}={value} is not a multiple of num_envs x unroll_length = {per_iteration}: "
-                         f"every {used} env steps instead")
-    return notes
+            changed.append(f"{key} {value:,} -> {max(value // per_iteration, 1) * per_iteration:,}")
+    return [f"note: whole iterations of num_envs x unroll_length = {per_iteration:,} env steps: "
+            + ", ".join(changed)] if changed else []
 
 
 class _MetricsLog:

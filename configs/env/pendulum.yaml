@@ -21,4 +21,4 @@ algo:
   actor_lr: 1.0e-3
   critic_lr: 1.0e-3
 eval_every: 8000
-checkpoint_every: 12000
+checkpoint_every: 12800   # whole iterations of 64 env steps
