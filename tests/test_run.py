@@ -186,12 +186,20 @@ class NaNPendulum(Pendulum):
         return state.replace(info=dict(state.info, t=jnp.zeros(())))
 
 
-def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    monkeypatch.setitem(envs._REGISTRY, "nan_pendulum", lambda backend=None, **kw: NaNPendulum())
+def _faulty_env_cfg(tmp_path, monkeypatch, env_cls) -> dict:
+    """The tiny run on `env_cls` (registered for the test) in tmp_path/nan: 8 envs x 4 steps an iteration,
+    checkpoints every 128 env steps, an eval every 256, learning from 512."""
+    name = env_cls.__name__.lower()
+    monkeypatch.setitem(envs._REGISTRY, name, lambda backend=None, **kw: env_cls())
     cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
                                           "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
                                  resolve=True)
-    cfg["env"]["name"] = "nan_pendulum"
+    cfg["env"]["name"] = name
+    return cfg
+
+
+def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = _faulty_env_cfg(tmp_path, monkeypatch, NaNPendulum)
     with pytest.raises(NonFiniteError, match=r"non-finite .* at env step \d+"):
         run(cfg)
     step, path = checkpoint.latest(tmp_path / "nan" / "checkpoints")
@@ -217,11 +225,7 @@ def test_a_nan_reward_in_the_warm_up_stops_the_run_naming_its_step(tmp_path, mon
     """A NaN reward before learning starts leaves the losses finite (nothing learns yet) and the observations
     too: the run still stops at the next logging point, naming the env step where the reward went NaN, and
     the last checkpoint kept is from before it, its replay buffer finite (a later one would hold the NaN)."""
-    monkeypatch.setitem(envs._REGISTRY, "nan_reward_pendulum", lambda backend=None, **kw: NaNRewardPendulum())
-    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
-                                          "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
-                                 resolve=True)
-    cfg["env"]["name"] = "nan_reward_pendulum"
+    cfg = _faulty_env_cfg(tmp_path, monkeypatch, NaNRewardPendulum)
     with pytest.raises(NonFiniteError, match=r"non-finite reward at env step 160;"):  # step 20 of 8 envs
         run(cfg)
     step, path = checkpoint.latest(tmp_path / "nan" / "checkpoints")
@@ -235,7 +239,6 @@ def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, mo
     run stops on the NaN instead and the last periodic checkpoint stays the good one."""
     import tqc_jax.run as run_module
 
-    monkeypatch.setitem(envs._REGISTRY, "nan_reward_pendulum", lambda backend=None, **kw: NaNRewardPendulum())
     real = run_module.compile_concurrently
 
     def interrupted_at_call_7(*args, **kwargs):  # 32 env steps a call: the NaN at 160 (call 5), Ctrl-C at 224
@@ -251,10 +254,7 @@ def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, mo
         return trainer._replace(iteration=iteration)
 
     monkeypatch.setattr(run_module, "compile_concurrently", interrupted_at_call_7)
-    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
-                                          "checkpoint_every=128", "warmup_steps=512", "learning_starts=512"),
-                                 resolve=True)
-    cfg["env"]["name"] = "nan_reward_pendulum"
+    cfg = _faulty_env_cfg(tmp_path, monkeypatch, NaNRewardPendulum)
     with pytest.raises(NonFiniteError, match=r"non-finite reward at env step 160;"):
         run(cfg)
     assert checkpoint.latest(tmp_path / "nan" / "checkpoints")[0] == 128
