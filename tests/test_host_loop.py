@@ -126,14 +126,32 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     for j, (lo, hi) in enumerate(((0.0, 1.0), (-2.0, 3.0))):  # uniform over the box: each quarter ~ 1/4
         counts = np.histogram(warm[:, j], bins=4, range=(lo, hi))[0] / len(warm)
         assert np.all(np.abs(counts - 0.25) < 0.1), counts
-    # the run's policy and evaluation work as for on-device runs
+    # the run's policy and evaluation work as for on-device runs, and make no training simulators (num_envs
+    # of them, processes where async) and leave none open: only the eval env, closed once used
+    from envs import gym_envs
     from tqc_jax import load_policy
     from tqc_jax.evaluate import evaluate
 
+    made, real_close = [], gym_envs.GymVectorEnv.close
+    real_init = gym_envs.GymVectorEnv.__init__
+
+    def init_spy(self, env_id, num_envs, *args, **kwargs):
+        made.append(dict(num_envs=num_envs, closed=False))
+        self._spy = made[-1]
+        real_init(self, env_id, num_envs, *args, **kwargs)
+
+    def close_spy(self):
+        self._spy["closed"] = True
+        real_close(self)
+
+    monkeypatch.setattr(gym_envs.GymVectorEnv, "__init__", init_spy)
+    monkeypatch.setattr(gym_envs.GymVectorEnv, "close", close_spy)
     action = np.asarray(load_policy(run_dir)(np.zeros((3, 3), np.float32)))
     assert action.shape == (3, 2) and np.all(np.abs(action) <= 1)
+    assert made == [dict(num_envs=1, closed=True)]
     result = evaluate(run_dir, episodes=2)
     assert result["checkpoint_step"] == 400 and result["eval_length_mean"] in (3.0, 5.0, 4.0)
+    assert made[1:] == [dict(num_envs=2, closed=True)]  # episodes=2 eval envs, not the run's 2 training ones
 
 
 def test_resume_continues_the_episode_count_and_the_metrics(tmp_path):

@@ -34,7 +34,7 @@ def _load(run_dir: Path, num_envs: int, lane: int = 0):
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = num_envs
-    trainer, train_cfg, _ = build(cfg)
+    trainer, train_cfg, _ = build(cfg, train_env=False)  # a gymnasium run's training simulators are not made
     step, state = load_state(run_dir, cfg, trainer, train_cfg, lane)
     return cfg, trainer, state, step
 
@@ -46,8 +46,13 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
     run_dir = Path(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes={episodes!r} is invalid: must be a positive integer")
+    from tqc_jax.run import close_envs
+
     cfg, trainer, state, step = _load(run_dir, episodes, lane)
-    result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
+    try:
+        result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
+    finally:
+        close_envs(trainer)
     result.update(checkpoint_step=step, episodes=episodes)
     if lane:
         result.update(lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)

@@ -37,8 +37,11 @@ class NonFiniteError(RuntimeError):
     """Training produced a NaN or inf; the message names the step and the quantity."""
 
 
-def build(cfg: Any):
-    """(trainer, train config, training env) from a resolved Hydra/OmegaConf config (or a plain dict)."""
+def build(cfg: Any, train_env: bool = True):
+    """(trainer, train config, training env) from a resolved Hydra/OmegaConf config (or a plain dict).
+    `train_env=False` (loading a policy, evaluating): a gymnasium run's training vector env, num_envs x
+    num_seeds simulators (processes where async), is not made, and None comes back in its place; an
+    on-device env is made either way (it allocates nothing until reset, and its shapes are the state's)."""
     cfg = _as_dict(cfg)
     algo = dict(cfg["algo"])
     name = algo.pop("name")
@@ -53,7 +56,7 @@ def build(cfg: Any):
     algo_cfg = config_cls(**{k: v for k, v in algo.items() if k in fields})
     env_cfg = cfg["env"]
     if gym_envs.is_gym(env_cfg["name"]):
-        return _build_host(cfg, algo_cfg, make_agent)
+        return _build_host(cfg, algo_cfg, make_agent, train_env)
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
@@ -83,17 +86,19 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
                              f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})")
 
 
-def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any):
-    """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate."""
+def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = True):
+    """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
+    Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
     _refuse_other_loops_keys(cfg, TrainConfig, HostConfig, "gymnasium (host) environments")
     host_fields = {f.name for f in dataclasses.fields(HostConfig)}
     host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     env_cfg = dict(cfg["env"])
     name = env_cfg.pop("name")
-    env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg)
     eval_env = gym_envs.make_gym(name, cfg.get("eval_envs", 16), seed=host_cfg.seed + 1, **env_cfg)
-    agent = make_agent(algo_cfg, env.observation_size, env.action_size)
-    trainer = make_host_trainer(env.observation_size, env.action_size, agent, host_cfg)
+    env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg) \
+        if train_env else None
+    agent = make_agent(algo_cfg, eval_env.observation_size, eval_env.action_size)
+    trainer = make_host_trainer(eval_env.observation_size, eval_env.action_size, agent, host_cfg)
 
     def evaluate(agent_state, stats, key):
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
@@ -602,6 +607,14 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
     return found[0], loaded
 
 
+def close_envs(trainer: Any) -> None:
+    """Close a host trainer's gymnasium eval env (its simulators, processes where async); on-device trainers
+    hold none."""
+    eval_env = getattr(trainer, "eval_env", None)
+    if eval_env is not None and hasattr(eval_env, "close"):
+        eval_env.close()
+
+
 def load_policy(run_dir: str | Path, lane: int = 0):
     """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
     run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). The replay buffer in
@@ -610,8 +623,12 @@ def load_policy(run_dir: str | Path, lane: int = 0):
 
     run_dir = Path(run_dir)
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
-    trainer, train_cfg, _ = build(cfg)
-    _, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
+    cfg["eval_envs"] = 1  # the policy needs no env: a gymnasium run's eval env gives the sizes, then closes
+    trainer, train_cfg, _ = build(cfg, train_env=False)
+    try:
+        _, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
+    finally:
+        close_envs(trainer)
     actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
