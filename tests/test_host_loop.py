@@ -1,6 +1,7 @@
 """The gymnasium host loop: next-step auto-reset handled, TQC+ schedule, warm-up, resume, Pendulum learns."""
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -212,12 +213,17 @@ def test_pendulum_v1_learns_through_the_cli(tmp_path):
            "total_env_steps=6000", "warmup_steps=1000", "eval_every=6000", "checkpoint_every=6000", "eval_envs=5",
            "algo.n_critics=2", "algo.n_quantiles=10", "algo.critic_hidden=[64,64]", "algo.actor_hidden=[64,64]",
            "algo.actor_lr=1e-3", "algo.critic_lr=1e-3", "algo.alpha_lr=1e-3", "batch_size=128",
-           f"run_dir={run_dir}", "progress=false"]
+           f"run_dir={run_dir}"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("config.yaml", "metrics.csv", "episodes.csv", "learning_curve.png"):
         assert (run_dir / name).exists(), name
     final = float(list(csv.DictReader((run_dir / "metrics.csv").open()))[-1]["eval_return_mean"])
+    # the host loop's progress bar (one line per logging point off a terminal): all steps done, a rate, the
+    # eval return the CSV holds, no time left
+    bars = re.findall(r"\] +([\d,]+)/([\d,]+) +([\d,]+) steps/s +eval return (-?[\d,.]+) +ETA ([\d,]+) s", proc.stdout)
+    assert bars and bars[-1][:2] == ("6,000", "6,000") and int(bars[-1][2].replace(",", "")) > 0, proc.stdout[-2000:]
+    assert bars[-1][3:] == (f"{final:,.1f}", "0")
     random = _random_pendulum_return()
     assert final > random + 500, (final, random)  # random ≈ -1200; a learned swing-up is above -700
 

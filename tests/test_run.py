@@ -45,6 +45,7 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     assert (run_dir / "learning_curve.png").stat().st_size > 10_000
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [512, 1024]
+    assert bars[-1][3] == f"{float(rows[-1]['eval_return_mean']):,.1f}"  # the bar's eval return is the CSV's latest
     assert {"critic_loss", "eval_return_mean", "eval_return_std", "eval_length_mean"} <= set(rows[0])
     # samples drawn per new transition: 4 vector steps x 1 update x 32 samples per 4 x 8 env steps
     assert [float(r["replay_ratio"]) for r in rows] == [4 * 1 * 32 / (4 * 8)] * 2
