@@ -171,6 +171,37 @@ def test_a_resume_drops_the_rows_written_after_its_checkpoint(tmp_path):
     assert [r["env_steps"] for r in b] == [r["env_steps"] for r in a] == ["256", "512", "768", "1024"]
     for key in ("critic_loss", "eval_return_mean"):
         assert [r[key] for r in b] == [r[key] for r in a], key  # bitwise on CPU
+    # TensorBoard: both runs' event files, read as TensorBoard reads them (a START session log at step s hides
+    # the events before it at steps >= s), give each scalar once per step, the uninterrupted run's values
+    full_tb, part_tb = _tensorboard_scalars(full / "tb"), _tensorboard_scalars(part / "tb")
+    assert len(list((part / "tb").iterdir())) == 2 and part_tb.keys() == full_tb.keys()
+    for tag, points in part_tb.items():
+        assert [s for s, _ in points] == [s for s, _ in full_tb[tag]], (tag, points)
+    assert [s for s, _ in part_tb["critic_loss"]] == [256, 512, 768, 1024]
+    for tag in ("critic_loss", "eval_return_mean"):  # wall-clock tags differ, as between any two runs
+        assert part_tb[tag] == full_tb[tag], tag
+
+
+def _tensorboard_scalars(tb_dir) -> dict:
+    """{tag: [(step, value), ...]} from a directory's event files in the order written, with TensorBoard's
+    purge of orphaned data: an Event carrying SessionLog START at step s drops the earlier events at steps >= s.
+    TFRecord framing: u64 length, u32 crc, payload, u32 crc."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+    scalars: dict = {}
+    for path in sorted(tb_dir.iterdir()):  # tensorboardX names files by their creation time
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = Event.FromString(data[at + 12:at + 12 + length])
+            at += 12 + length + 4
+            if event.HasField("session_log") and event.session_log.status == SessionLog.START:
+                scalars = {tag: [p for p in points if p[0] < event.step] for tag, points in scalars.items()}
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
+    return scalars
 
 
 class NaNPendulum(Pendulum):
