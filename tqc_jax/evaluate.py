@@ -24,19 +24,6 @@ from typing import Any
 import jax
 
 import envs
-from tqc_jax import checkpoint
-
-
-def _load(run_dir: Path, num_envs: int, lane: int = 0):
-    from omegaconf import OmegaConf
-
-    from tqc_jax.run import build, load_state
-
-    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
-    cfg["eval_envs"] = num_envs
-    trainer, train_cfg, _ = build(cfg, train_env=False)  # a gymnasium run's training simulators are not made
-    step, state = load_state(run_dir, cfg, trainer, train_cfg, lane)
-    return cfg, trainer, state, step
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0,
@@ -46,9 +33,9 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
     run_dir = Path(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes={episodes!r} is invalid: must be a positive integer")
-    from tqc_jax.run import close_envs
+    from tqc_jax.run import close_envs, load_run
 
-    cfg, trainer, state, step = _load(run_dir, episodes, lane)
+    cfg, trainer, step, state = load_run(run_dir, episodes, lane)  # a gymnasium run's training env is not made
     try:
         result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
     finally:

@@ -611,24 +611,34 @@ def close_envs(trainer: Any) -> None:
     """Close a host trainer's gymnasium eval env (its simulators, processes where async); on-device trainers
     hold none."""
     eval_env = getattr(trainer, "eval_env", None)
-    if eval_env is not None and hasattr(eval_env, "close"):
+    if eval_env is not None:
         eval_env.close()
+
+
+def load_run(run_dir: Path, eval_envs: int, lane: int = 0) -> tuple[dict, Any, int, LoadedAgent]:
+    """(config, trainer with `eval_envs` eval envs, step, agent and normaliser) of a run's newest checkpoint,
+    for `load_policy` and `evaluate`: no training env of a gymnasium run is made (`build(train_env=False)`); the
+    caller closes the eval env (`close_envs`), which is closed here where the load fails."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    cfg["eval_envs"] = eval_envs
+    trainer, train_cfg, _ = build(cfg, train_env=False)
+    try:
+        step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
+    except BaseException:
+        close_envs(trainer)
+        raise
+    return cfg, trainer, step, loaded
 
 
 def load_policy(run_dir: str | Path, lane: int = 0):
     """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
     run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). The replay buffer in
     the checkpoint is neither read nor allocated (`load_state`)."""
-    from omegaconf import OmegaConf
-
-    run_dir = Path(run_dir)
-    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
-    cfg["eval_envs"] = 1  # the policy needs no env: a gymnasium run's eval env gives the sizes, then closes
-    trainer, train_cfg, _ = build(cfg, train_env=False)
-    try:
-        _, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
-    finally:
-        close_envs(trainer)
+    # the policy needs no env: a gymnasium run's one eval env gives the sizes, then closes
+    _, trainer, _, loaded = load_run(Path(run_dir), 1, lane)
+    close_envs(trainer)
     actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
