@@ -368,8 +368,18 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
         checkpoint.restore(path, template)  # the buffer's arrays are not in it
     cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false"), resolve=True)
     cfg["resume"] = str(first)
+    template = template._replace(buffer=None)
+
+    def gradient_steps():
+        return int(checkpoint.restore_part(checkpoint.latest(first / "checkpoints")[1], template,
+                                           lambda s: s.agent).step)
+
+    before = gradient_steps()
     run(cfg)  # continues to 1024 with an empty buffer
     assert checkpoint.latest(first / "checkpoints")[0] == 1024
+    # it first refills learning_starts = 256 env steps (8 iterations of 8 envs x 4 steps) without an update, then
+    # updates in the other 8 iterations (4 each): not in all 16, as updating from an emptied buffer would
+    assert before > 0 and gradient_steps() - before == 8 * 4
     assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)
     # load_policy (and evaluate) read the agent and normaliser alone (no full restore), with the same actions
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)

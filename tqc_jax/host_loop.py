@@ -659,7 +659,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     from pathlib import Path
 
     from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _steps_at_most,
-                             _tensorboard, DeferredInterrupt, drop_rows_after, save_on_interrupt, save_state)
+                             _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
+                             save_on_interrupt, save_state)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -692,6 +693,15 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     next_eval = (env_steps // eval_every + 1) * eval_every
     next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
     learning_starts = hc.learning_starts
+    # a resume without its buffer: no update before the buffer again holds what a fresh run learns from
+    refill = resume_refill_steps(cfg, env_steps, int(np.max(np.asarray(buffer_state.size))),
+                                 learning_starts if learning_starts is not None else
+                                 max(hc.warmup_steps, hc.batch_size_at(updates)), hc.buffer_capacity)
+    refilled_at = env_steps + refill
+    if refill:
+        print(f"resume: the checkpoint holds no replay buffer; {refill:,} env steps refill it before updates "
+              f"resume (resume_refill_steps); a run resumed without its buffer does not go on as it was (README)",
+              flush=True)
     seeds = [hc.seed + s for s in range(lanes)]
     print(f"run_dir {run_dir}: host loop, {n} x {env.env_id}" + (f" in each of {lanes} lanes (seeds {seeds[0]}.."
           f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call"
@@ -789,7 +799,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         env_steps = int(lane_steps.min())
         stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
         batch_size = hc.batch_size_at(updates)
-        ready = (env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)
+        ready = ((env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)) \
+            and env_steps >= refilled_at
         if ready:
             credit += hc.utd * stored
         learn_now = ready and credit >= hc.updates_per_call

@@ -263,6 +263,9 @@ def run(cfg: Any) -> Path:
     per_iteration = train_cfg.env_steps_per_iteration
     n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
     start_iteration = int(state.env_steps) // per_iteration
+    refill = resume_refill_steps(cfg, int(state.env_steps), int(state.buffer.size),
+                                 max(train_cfg.learning_starts, per_iteration), train_cfg.buffer_capacity)
+    refill_iterations = min(math.ceil(refill / per_iteration), max(n_iterations - start_iteration - 1, 0))
     eval_every = max(int(cfg.get("eval_every", 10_000)) // per_iteration, 1)
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
     print(f"run_dir {run_dir}: {n_iterations} iterations of {per_iteration} env steps, "
@@ -275,6 +278,15 @@ def run(cfg: Any) -> Path:
     interrupt = DeferredInterrupt().install()
     watch = _NonFiniteWatch()
     try:
+        if refill_iterations:  # env steps and buffer writes only; no row, evaluation or checkpoint falls in them
+            print(f"resume: the checkpoint holds no replay buffer; {refill_iterations * per_iteration:,} env steps "
+                  f"refill it before updates resume (resume_refill_steps); a run resumed without its buffer does not "
+                  f"go on as it was (README)", flush=True)
+            for _ in range(refill_iterations):
+                interrupt.check()
+                state, nonfinite_at = trainer.refill(state)
+                watch.add(nonfinite_at)
+            start_iteration += refill_iterations
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
             state, metrics = trainer.iteration(state)
@@ -501,6 +513,22 @@ def restore_state(path: Path, template: Any, cfg: dict) -> Any:
     if cfg.get("checkpoint_buffer", True):
         return checkpoint.restore(path, template)
     return checkpoint.restore(path, template._replace(buffer=None))._replace(buffer=template.buffer)
+
+
+def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, default: int, capacity: int) -> int:
+    """The env steps a run collects before its updates resume, where it continues a checkpoint saved without
+    its replay buffer (`checkpoint_buffer=false`): `resume_refill_steps` (null: `default`, the loop's own fill
+    before its first update), at most `capacity`; 0 for a run that starts afresh or has its buffer. Updating
+    at once from the first transitions of an emptied buffer wrecked every resumed BipedalWalker (CPU, session
+    18: from up to ~290 to ~-100 within two episodes); a 2,000-step refill only delayed it until the updates
+    resumed, so only the buffer itself continues a run as it was (BENCHMARKS.md, README)."""
+    value = cfg.get("resume_refill_steps")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+        raise ValueError(f"resume_refill_steps={value!r} is invalid: must be null (the loop's own fill before "
+                         f"learning) or an integer >= 0 (env steps)")
+    if env_steps == 0 or buffer_size > 0:
+        return 0
+    return min(default if value is None else value, capacity)
 
 
 def _write_config(path: Path, cfg: dict) -> None:

@@ -181,6 +181,9 @@ class Trainer(NamedTuple):
     # jitted, state donated: the iteration without its updates (env steps, buffer write, normaliser), so a
     # benchmark can time what stepping the envs costs; compiled only when called
     collect: Callable[[TrainState], TrainState] | None = None
+    # jitted, state donated: the same, also returning where a reward / observation first went non-finite (as the
+    # iteration's `nonfinite_at`); a resume without its buffer refills it so (`tqc_jax.run`)
+    refill: Callable[[TrainState], tuple[TrainState, jax.Array]] | None = None
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
@@ -354,6 +357,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         evaluate=jax.jit(evaluate),
         policy=policy,
         collect=jax.jit(lambda state: collect_steps(state)[0], donate_argnums=0),
+        refill=jax.jit(lambda state: (lambda out: (out[0], out[3]))(collect_steps(state)), donate_argnums=0),
     )
 
 
