@@ -520,7 +520,7 @@ def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, default: in
     its replay buffer (`checkpoint_buffer=false`): `resume_refill_steps` (null: `default`, the loop's own fill
     before its first update), at most `capacity`; 0 for a run that starts afresh or has its buffer. Updating
     at once from the first transitions of an emptied buffer wrecked every resumed BipedalWalker (CPU, session
-    18: from up to ~290 to ~-100 within two episodes); a 2,000-step refill only delayed it until the updates
+    18: from up to ~290 to ~-100 at once); a 2,000-step refill only delayed it until the updates
     resumed, so only the buffer itself continues a run as it was (BENCHMARKS.md, README)."""
     value = cfg.get("resume_refill_steps")
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
