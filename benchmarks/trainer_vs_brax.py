@@ -365,7 +365,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     collect_times = []
     for _ in range(8):
         ti = time.perf_counter()
-        state = jax.block_until_ready(collect(state))
+        state, _ = jax.block_until_ready(collect(state))
         collect_times.append(time.perf_counter() - ti)
     t_env, t_full = med(collect_times), med(full_iter_times)
     learn_wall = float(np.sum(full_iter_times))

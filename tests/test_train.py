@@ -79,7 +79,7 @@ def test_iteration_compiles_once_and_learns_after_learning_starts():
 def test_collect_is_the_iteration_without_its_updates():
     """trainer.collect (what a benchmark times as the env share) writes what the iteration writes, learns nothing."""
     cfg, trainer = scripted_trainer(learning_starts=0)
-    collected = trainer.collect(trainer.init(jax.random.key(3)))
+    collected, _ = trainer.collect(trainer.init(jax.random.key(3)))
     full, metrics = trainer.iteration(trainer.init(jax.random.key(3)))
     assert bool(metrics["learning"]) and int(full.agent.step) == cfg.updates_per_iteration
     assert int(collected.agent.step) == 0 and int(collected.env_steps) == cfg.env_steps_per_iteration

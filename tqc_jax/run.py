@@ -284,7 +284,7 @@ def run(cfg: Any) -> Path:
                   f"go on as it was (README)", flush=True)
             for _ in range(refill_iterations):
                 interrupt.check()
-                state, nonfinite_at = trainer.refill(state)
+                state, nonfinite_at = trainer.collect(state)
                 watch.add(nonfinite_at)
             start_iteration += refill_iterations
         for it in range(start_iteration, n_iterations):

@@ -178,12 +178,11 @@ class Trainer(NamedTuple):
     iteration: Callable[[TrainState], tuple[TrainState, dict]]  # jitted, state donated
     evaluate: Callable[[AgentState, RunningStats, jax.Array], dict]  # jitted
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
-    # jitted, state donated: the iteration without its updates (env steps, buffer write, normaliser), so a
-    # benchmark can time what stepping the envs costs; compiled only when called
-    collect: Callable[[TrainState], TrainState] | None = None
-    # jitted, state donated: the same, also returning where a reward / observation first went non-finite (as the
-    # iteration's `nonfinite_at`); a resume without its buffer refills it so (`tqc_jax.run`)
-    refill: Callable[[TrainState], tuple[TrainState, jax.Array]] | None = None
+    # jitted, state donated: the iteration without its updates (env steps, buffer write, normaliser) -> (state,
+    # where a reward / observation first went non-finite, as the iteration's `nonfinite_at`). A resume without
+    # its buffer refills it so (`tqc_jax.run`), and a benchmark times what stepping the envs costs; compiled
+    # only when called
+    collect: Callable[[TrainState], tuple[TrainState, jax.Array]] | None = None
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
@@ -350,14 +349,17 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             eval_length_min=jnp.min(length), eval_length_max=jnp.max(length),
         )
 
+    def collect_only(state: TrainState) -> tuple[TrainState, jax.Array]:
+        state, _, _, nonfinite_at = collect_steps(state)
+        return state, nonfinite_at
+
     return Trainer(
         init=jax.jit(init),
         iteration=SplitIteration(jax.jit(collect_steps, donate_argnums=0), jax.jit(learn_part, donate_argnums=0))
         if cfg.split_iteration else jax.jit(iteration, donate_argnums=0),
         evaluate=jax.jit(evaluate),
         policy=policy,
-        collect=jax.jit(lambda state: collect_steps(state)[0], donate_argnums=0),
-        refill=jax.jit(lambda state: (lambda out: (out[0], out[3]))(collect_steps(state)), donate_argnums=0),
+        collect=jax.jit(collect_only, donate_argnums=0),
     )
 
 
