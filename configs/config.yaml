@@ -12,7 +12,7 @@ eval_every: 10000        # env steps
 eval_envs: 16
 checkpoint_every: 50000  # env steps; also at the end
 checkpoint_buffer: true  # false: checkpoints leave the replay buffer out (smaller; a resume then refills it)
-resume_refill_steps: null  # a resume without the buffer collects this many env steps before updating (null: the loop's own pre-learning fill)
+resume_refill_steps: null  # a resume without the buffer collects this many env steps before updating (null: as many as the buffer held, at most buffer_capacity)
 progress: true
 compilation_cache: ~/.cache/tqc_jax/xla  # compiled programs kept across runs (seed sweeps, resumes); null: off
 

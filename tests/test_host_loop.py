@@ -991,8 +991,9 @@ def test_scan_mode_runs_no_chunk_that_a_row_would_cut_short(tmp_path, monkeypatc
 
 
 def test_a_resume_without_the_buffer_refills_it_before_updating(tmp_path):
-    """checkpoint_buffer=false: the resumed run collects `resume_refill_steps` env steps (null: learning_starts)
-    into its emptied buffer before the next update, instead of updating at once from its first transitions."""
+    """checkpoint_buffer=false: the resumed run collects `resume_refill_steps` env steps (null: as many as the
+    buffer held, the checkpoint's 300) into its emptied buffer before the next update, instead of updating at once
+    from its first transitions."""
     import shutil
 
     from tqc_jax.run import resume_config
@@ -1005,10 +1006,10 @@ def test_a_resume_without_the_buffer_refills_it_before_updating(tmp_path):
     for refill in ("150", "null", "0"):
         copy = tmp_path / f"nb_{refill}"
         shutil.copytree(first, copy)
-        run(resume_config(copy, ["total_env_steps=600", f"resume_refill_steps={refill}"]))
+        run(resume_config(copy, ["total_env_steps=800", f"resume_refill_steps={refill}"]))
         rows = [(int(r["env_steps"]), int(r["updates"])) for r in csv.DictReader((copy / "metrics.csv").open())]
         after = [(s, u) for s, u in rows if s > 300]
-        still = {"150": 450, "null": 400, "0": 300}[refill]  # the checkpoint's step + the refill
+        still = {"150": 450, "null": 600, "0": 300}[refill]  # the checkpoint's step + the refill
         assert all(u == at_checkpoint for s, u in after if s < still) and after[-1][1] > at_checkpoint, rows
         assert any(s < still for s, _ in after) == (refill != "0")  # rows fell inside the refill
         if refill == "0":  # the old behaviour: updates from the first rows on

@@ -352,6 +352,23 @@ def test_brax_html_render(tmp_path):
     assert np.ptp(frames[0]) > 0 and any(np.any(f != frames[0]) for f in frames[1:])  # a scene, and it moves
 
 
+def test_the_refill_after_a_buffer_less_resume_is_the_buffer_it_lost_at_most_its_capacity():
+    from tqc_jax.run import resume_refill_steps
+
+    cases = [  # (setting, env steps at the checkpoint, buffer size restored, capacity) -> env steps to refill
+        ((None, 3_000, 0, 100_000), 3_000),    # null: as many as the buffer held (one transition a step)
+        ((None, 250_000, 0, 100_000), 100_000),  # ... which is at most its capacity
+        ((500, 3_000, 0, 100_000), 500), ((0, 3_000, 0, 100_000), 0), ((10**6, 3_000, 0, 4_096), 4_096),
+        ((None, 0, 0, 100_000), 0),            # a fresh run
+        ((None, 3_000, 3_000, 100_000), 0),    # a checkpoint with its buffer
+    ]
+    for (setting, steps, size, capacity), expected in cases:
+        assert resume_refill_steps({"resume_refill_steps": setting}, steps, size, capacity) == expected
+    for bad in (-1, 2.5, True, "all"):
+        with pytest.raises(ValueError, match=rf"resume_refill_steps={bad!r} is invalid: must be null"):
+            resume_refill_steps({"resume_refill_steps": bad}, 3_000, 0, 100_000)
+
+
 def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
     first = run(tiny_cfg(tmp_path / "nb", "checkpoint_buffer=false", "total_env_steps=512"))
     step, path = checkpoint.latest(first / "checkpoints")
@@ -374,12 +391,13 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
         return int(checkpoint.restore_part(checkpoint.latest(first / "checkpoints")[1], template,
                                            lambda s: s.agent).step)
 
+    cfg["total_env_steps"] = 1536
     before = gradient_steps()
-    run(cfg)  # continues to 1024 with an empty buffer
-    assert checkpoint.latest(first / "checkpoints")[0] == 1024
-    # it first refills learning_starts = 256 env steps (8 iterations of 8 envs x 4 steps) without an update, then
-    # updates in the other 8 iterations (4 each): not in all 16, as updating from an emptied buffer would
-    assert before > 0 and gradient_steps() - before == 8 * 4
+    run(cfg)  # continues to 1536 with an empty buffer
+    assert checkpoint.latest(first / "checkpoints")[0] == 1536
+    # it first refills as many env steps as the buffer held, 512 (16 iterations of 8 envs x 4 steps), without an
+    # update, then updates in the other 16 iterations (4 each): not in all 32, as updating from an emptied buffer would
+    assert before > 0 and gradient_steps() - before == 16 * 4
     assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)
     # load_policy (and evaluate) read the agent and normaliser alone (no full restore), with the same actions
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)

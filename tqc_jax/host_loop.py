@@ -693,10 +693,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     next_eval = (env_steps // eval_every + 1) * eval_every
     next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
     learning_starts = hc.learning_starts
-    # a resume without its buffer: no update before the buffer again holds what a fresh run learns from
-    refill = resume_refill_steps(cfg, env_steps, int(np.max(np.asarray(buffer_state.size))),
-                                 learning_starts if learning_starts is not None else
-                                 max(hc.warmup_steps, hc.batch_size_at(updates)), hc.buffer_capacity)
+    # a resume without its buffer: no update before the buffer again holds as many transitions as it did
+    refill = resume_refill_steps(cfg, env_steps, int(np.max(np.asarray(buffer_state.size))), hc.buffer_capacity)
     refilled_at = env_steps + refill
     if refill:
         print(f"resume: the checkpoint holds no replay buffer; {refill:,} env steps refill it before updates "

@@ -263,8 +263,7 @@ def run(cfg: Any) -> Path:
     per_iteration = train_cfg.env_steps_per_iteration
     n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
     start_iteration = int(state.env_steps) // per_iteration
-    refill = resume_refill_steps(cfg, int(state.env_steps), int(state.buffer.size),
-                                 max(train_cfg.learning_starts, per_iteration), train_cfg.buffer_capacity)
+    refill = resume_refill_steps(cfg, int(state.env_steps), int(state.buffer.size), train_cfg.buffer_capacity)
     refill_iterations = min(math.ceil(refill / per_iteration), max(n_iterations - start_iteration - 1, 0))
     eval_every = max(int(cfg.get("eval_every", 10_000)) // per_iteration, 1)
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
@@ -515,20 +514,23 @@ def restore_state(path: Path, template: Any, cfg: dict) -> Any:
     return checkpoint.restore(path, template._replace(buffer=None))._replace(buffer=template.buffer)
 
 
-def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, default: int, capacity: int) -> int:
+def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, capacity: int) -> int:
     """The env steps a run collects before its updates resume, where it continues a checkpoint saved without
-    its replay buffer (`checkpoint_buffer=false`): `resume_refill_steps` (null: `default`, the loop's own fill
-    before its first update), at most `capacity`; 0 for a run that starts afresh or has its buffer. Updating
-    at once from the first transitions of an emptied buffer wrecked every resumed BipedalWalker (CPU, session
-    18: from up to ~290 to ~-100 at once); a 2,000-step refill only delayed it until the updates
-    resumed, so only the buffer itself continues a run as it was (BENCHMARKS.md, README)."""
+    its replay buffer (`checkpoint_buffer=false`): `resume_refill_steps`, or where that is null (the default)
+    as many as the buffer held at the checkpoint, `env_steps` (one transition a step), at most `capacity`; 0
+    for a run that starts afresh or has its buffer. On BipedalWalker (CPU, session 19, 2 seeds, 8,000 env steps
+    of learning after the resume) a 2,000-step refill (the loop's own pre-learning fill, the default before)
+    gave no episode >= 250 in 46, against 9 in 27 for the runs uninterrupted with their buffers; refilling as
+    many steps as the buffer held gave 7 in 33. Refilling costs env steps only, no updates (20,000 steps took
+    65 s of a 2-core CPU, against 20 min to collect them while learning). Only the buffer itself continues a
+    run as it was (BENCHMARKS.md, README)."""
     value = cfg.get("resume_refill_steps")
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-        raise ValueError(f"resume_refill_steps={value!r} is invalid: must be null (the loop's own fill before "
-                         f"learning) or an integer >= 0 (env steps)")
+        raise ValueError(f"resume_refill_steps={value!r} is invalid: must be null (as many env steps as the buffer "
+                         f"held, at most buffer_capacity) or an integer >= 0 (env steps)")
     if env_steps == 0 or buffer_size > 0:
         return 0
-    return min(default if value is None else value, capacity)
+    return min(env_steps if value is None else value, capacity)
 
 
 def _write_config(path: Path, cfg: dict) -> None:
