@@ -455,6 +455,42 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
     assert int(metrics[-1]["env_steps"]) == 1000 and int(metrics[-1]["updates"]) > int(metrics[2]["updates"])
 
 
+def test_policy_noise_replays_a_checkpoints_policy_as_evaluation_does_and_adds_the_noise(lanes_run):
+    """benchmarks/policy_noise.py at noise scale 0 is the run's own evaluation (host_loop.evaluate: the same policy,
+    env seeds and action scaling, Pendulum's [-2, 2]); scale 1 samples; lane 1 of a run with lanes is seed 4's run."""
+    import importlib.util
+
+    from tqc_jax import host_loop
+    from tqc_jax.run import close_envs, load_run
+
+    spec = importlib.util.spec_from_file_location("policy_noise", REPO / "benchmarks" / "policy_noise.py")
+    policy_noise = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(policy_noise)
+    lanes, singles = lanes_run
+    rows = policy_noise.replay(singles[4], 600, [0.0, 1.0], episodes=3, seed=11)
+    _, trainer, step, loaded = load_run(singles[4], 3)
+    try:
+        ref = host_loop.evaluate(trainer, trainer.eval_env, loaded.agent, loaded.obs_stats, 11)
+    finally:
+        close_envs(trainer)
+    assert step == 600
+    det = np.array([r["ret"] for r in rows if r["scale"] == 0.0])
+    noisy = np.array([r["ret"] for r in rows if r["scale"] == 1.0])
+    assert [r["length"] for r in rows] == [200] * 6 and not any(r["fell"] for r in rows)
+    np.testing.assert_allclose([det.mean(), det.min(), det.max()],
+                               [ref["eval_return_mean"], ref["eval_return_min"], ref["eval_return_max"]], rtol=1e-4)
+    assert np.all(np.abs(noisy - det) > 1e-3)  # the same env seeds; only the noise differs
+    table = policy_noise.summary(rows, good=det.max())
+    assert [(t[0], t[1], t[2]) for t in table] == [(600, 0.0, 3), (600, 1.0, 3)]
+    assert table[0][3] == pytest.approx(det.mean()) and table[0][6] == pytest.approx(1 / 3)
+    lane = policy_noise.replay(lanes, 600, [0.0], episodes=3, seed=11, lane=1)
+    np.testing.assert_allclose([r["ret"] for r in lane], det, rtol=1e-3)
+    with pytest.raises(ValueError, match=r"--steps: 599 has no checkpoint .*step_600"):
+        policy_noise.replay(singles[4], 599, [0.0], episodes=1, seed=0)
+    with pytest.raises(ValueError, match=r"--scales='1,-1' is invalid"):
+        policy_noise.parse_numbers("1,-1", "scales")
+
+
 def test_num_seeds_is_validated_and_host_only(tmp_path):
     from tqc_jax.host_loop import HostConfig
 
