@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,22 +39,16 @@ def parse_numbers(text: str, name: str) -> list[float]:
 
 
 def restore(run_dir: Path, step: int, lane: int = 0):
-    """(config, trainer with its one eval env closed, loaded agent and normaliser) of checkpoint step_STEP: read
-    through a temporary run directory holding that one checkpoint (a symlink), so `run.load_run` picks it."""
+    """(config, loaded agent and normaliser) of checkpoint step_STEP (`run.load_run` at that step)."""
     from tqc_jax import run
 
     source = run_dir / "checkpoints" / f"step_{step}"
     if not source.is_dir():
         have = sorted((p.name for p in (run_dir / "checkpoints").glob("step_*")), key=lambda n: int(n[5:]))
         raise ValueError(f"--steps: {step} has no checkpoint {source}; the run has {have}")
-    with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "checkpoints").mkdir()
-        (Path(tmp) / "checkpoints" / source.name).symlink_to(source.resolve())
-        (Path(tmp) / "config.yaml").write_text((run_dir / "config.yaml").read_text())
-        cfg, trainer, got, loaded = run.load_run(Path(tmp), 1, lane)
-        run.close_envs(trainer)
-    assert got == step, (got, step)
-    return cfg, trainer, loaded
+    cfg, trainer, _, loaded = run.load_run(run_dir, 1, lane, step)
+    run.close_envs(trainer)
+    return cfg, loaded
 
 
 def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, seed: int, lane: int = 0,
@@ -70,7 +63,7 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
 
     if episodes < 1:
         raise ValueError(f"--episodes={episodes} is invalid: must be >= 1")
-    cfg, trainer, loaded = restore(Path(run_dir), step, lane)
+    cfg, loaded = restore(Path(run_dir), step, lane)
     env_cfg = dict(cfg["env"])
     name = env_cfg.pop("name")
     if not gym_envs.is_gym(name):
@@ -82,8 +75,8 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
     normalise = stats.normalize if cfg.get("normalize_obs", False) else (lambda x: x)
 
     @jax.jit
-    def act(obs, key, scale):
-        mean, log_std = actor.apply(loaded.agent.actor_params, normalise(obs))
+    def act(params, obs, key, scale):
+        mean, log_std = actor.apply(params, normalise(obs))
         return jnp.tanh(mean + scale * jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype))
 
     rows = []
@@ -95,7 +88,7 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
             key = jax.random.PRNGKey(seed + step)
             while not done.all():
                 key, sub = jax.random.split(key)
-                out = env.step(np.asarray(act(jnp.asarray(obs), sub, jnp.float32(scale))))
+                out = env.step(np.asarray(act(loaded.agent.actor_params, jnp.asarray(obs), sub, jnp.float32(scale))))
                 live = out["valid"] & ~done
                 ret[live] += out["reward"][live]
                 length[live] += 1
@@ -111,11 +104,12 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
 
 def summary(rows: list[dict], good: float = 300.0) -> list[tuple]:
     """(step, scale, episodes, mean, median, share fell, share >= good) per (step, scale), in row order."""
-    keys = list(dict.fromkeys((r["step"], r["scale"]) for r in rows))
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["step"], r["scale"]), []).append(r)
     out = []
-    for step, scale in keys:
-        ret = np.array([r["ret"] for r in rows if (r["step"], r["scale"]) == (step, scale)])
-        fell = np.array([r["fell"] for r in rows if (r["step"], r["scale"]) == (step, scale)])
+    for (step, scale), mine in groups.items():
+        ret, fell = np.array([r["ret"] for r in mine]), np.array([r["fell"] for r in mine])
         out.append((step, scale, len(ret), ret.mean(), float(np.median(ret)), fell.mean(), (ret >= good).mean()))
     return out
 

@@ -616,12 +616,14 @@ class LoadedAgent(NamedTuple):
     obs_stats: Any
 
 
-def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0) -> tuple[int, LoadedAgent]:
-    """(step, agent and normaliser) of a run's newest checkpoint; of a host run with lanes, lane `lane`'s
-    (the run of seed `seed + lane`), shaped as a one-seed run's. Read with `checkpoint.restore_part` against
-    the state's shapes alone: the replay buffer (gigabytes for a 1M-transition humanoid) is neither read
-    nor allocated."""
-    found = checkpoint.latest(run_dir / "checkpoints")
+def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0,
+               step: int | None = None) -> tuple[int, LoadedAgent]:
+    """(step, agent and normaliser) of a run's newest checkpoint, or of `checkpoints/step_{step}` where `step`
+    is given (the caller checks it exists); of a host run with lanes, lane `lane`'s (the run of seed
+    `seed + lane`), shaped as a one-seed run's. Read with `checkpoint.restore_part` against the state's shapes
+    alone: the replay buffer (gigabytes for a 1M-transition humanoid) is neither read nor allocated."""
+    found = checkpoint.latest(run_dir / "checkpoints") if step is None else \
+        (step, run_dir / "checkpoints" / f"step_{step}")
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
     if isinstance(train_cfg, HostConfig):
@@ -645,9 +647,10 @@ def close_envs(trainer: Any) -> None:
         eval_env.close()
 
 
-def load_run(run_dir: Path, eval_envs: int, lane: int = 0) -> tuple[dict, Any, int, LoadedAgent]:
-    """(config, trainer with `eval_envs` eval envs, step, agent and normaliser) of a run's newest checkpoint,
-    for `load_policy` and `evaluate`: no training env of a gymnasium run is made (`build(train_env=False)`); the
+def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
+             step: int | None = None) -> tuple[dict, Any, int, LoadedAgent]:
+    """(config, trainer with `eval_envs` eval envs, step, agent and normaliser) of a run's newest checkpoint
+    (or of `step`'s, as `load_state`), for `load_policy` and `evaluate`: no training env of a gymnasium run is made (`build(train_env=False)`); the
     caller closes the eval env (`close_envs`), which is closed here where the load fails."""
     from omegaconf import OmegaConf
 
@@ -655,7 +658,7 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0) -> tuple[dict, Any, i
     cfg["eval_envs"] = eval_envs
     trainer, train_cfg, _ = build(cfg, train_env=False)
     try:
-        step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane)
+        step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane, step)
     except BaseException:
         close_envs(trainer)
         raise
