@@ -133,7 +133,8 @@ def main() -> None:
         for step in steps:
             mine = replay(args.run_dir, step, scales, args.episodes, args.seed, args.lane, args.fall_reward)
             for row in summary(mine, args.good):
-                print(f"step {row[0]} scale {row[1]:g}: mean {row[3]:.1f}, fell {row[5]:.0%}", flush=True)
+                print(f"step {row[0]} scale {row[1]:g}: mean {row[3]:.1f}, fell {row[5]:.0%}, >= {args.good:g} {row[6]:.0%}",
+                      flush=True)
             rows += mine
     except ValueError as e:
         raise SystemExit(str(e))

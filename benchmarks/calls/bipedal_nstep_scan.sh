@@ -11,13 +11,18 @@
 # EASY_ONLY=1 runs the easy walker alone (for a call too short for Hardcore).
 # HC1=1 adds Hardcore at ONE env per lane (seeds 0,1 as lanes, the same settings) beside the 16-env run, so the
 # report's "Equal episodes" table says what 16 envs cost per episode (issue 4's parallelism cost).
+# REPLAY=1 checkpoints the easy lanes every 4,000 env steps and keeps the call's last RS (default 100) seconds to
+# replay each lane's last 3 checkpoints with the exploration noise at 0 and 1 (benchmarks/policy_noise.py, 20
+# episodes each, one process per lane): are the paper networks' falls after walking their policy's or their noise's
+# (session 20 asked this of small critics on the CPU)?
 # Results come back as bw.tgz (episodes.csv per process, the report tables). LIMIT = the seconds the call may take.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 L=${LIMIT:-590}
-BB=$((L - SECONDS - 45)); echo "budget $BB s"
+RS=$([ -n "$REPLAY" ] && echo ${RS:-100} || echo 0)
+BB=$((L - SECONDS - 45 - RS)); echo "budget $BB s, replay $RS s"
 X0="buffer_capacity=200000;checkpoint_buffer=false;n_step=3"
-X="$X0;host_scan_steps=${K:-100}"; XH="$X0;host_scan_steps=${HK:-0}"
+X="$X0;host_scan_steps=${K:-100}$([ -n "$REPLAY" ] && echo ';checkpoint_every=4000')"; XH="$X0;host_scan_steps=${HK:-0}"
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
 HARD=$([ -z "$EASY_ONLY" ] && echo hardcore); HARD1=$([ -n "$HARD" ] && [ -n "$HC1" ] && echo hardcore1)
@@ -26,6 +31,13 @@ HARD=$([ -z "$EASY_ONLY" ] && echo hardcore); HARD1=$([ -n "$HARD" ] && [ -n "$H
 [ -n "$HARD1" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 1 \
   --budget-s $BB --out $OUT/hardcore1 --extra "$XH" > $OUT/logs/hardcore1.log 2>&1 &
 wait
+if [ -n "$REPLAY" ]; then
+  RD=$OUT/bw_n3/ours_easy_s0-4
+  ST=$(ls -d $RD/checkpoints/step_* | sed 's/.*step_//' | grep -E '^[0-9]+$' | sort -n | tail -3 | paste -sd, -); echo "replay steps $ST"
+  for k in 0 1 2 3 4; do timeout -s INT $((RS - 10)) python benchmarks/policy_noise.py $RD --steps $ST --episodes 20 \
+    --scales 0,1 --lane $k --out $OUT/bw_n3/replay_lane$k.csv > $OUT/logs/replay$k.log 2>&1 & done; wait
+  for k in 0 1 2 3 4; do echo "== replay lane $k"; tail -8 $OUT/logs/replay$k.log; done
+fi
 echo "== bw_n3"; python benchmarks/bipedal_walker.py report $OUT/bw_n3 2>&1 | tail -12
 [ -n "$HARD" ] && { echo "== hardcore"; python benchmarks/bipedal_walker.py report $OUT/hardcore \
   ${HARD1:+$OUT/hardcore1} 2>&1 | tail -16; }
