@@ -95,6 +95,7 @@ class Plan:
     child_timeout_s: float
     unroll: int = 1  # lax.scan unroll of the update loop in the 'ours' rows
     ours_configs: tuple[str, ...] = ("a", "b", "c")
+    policy_delays: tuple[int, ...] = (1,)  # each 'ours' row at each of these `policy_delay`s
     ours_envs: dict[str, tuple[str, ...]] = dataclasses.field(  # config label -> envs of the 'ours' rows
         default_factory=lambda: {label: tuple(ENVS) for label in NETS}
     )
@@ -263,7 +264,8 @@ def make_train_call(agent, n_steps: int, batch: int, unroll: int = 1) -> Callabl
     return jax.jit(train_call, donate_argnums=0)
 
 
-def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, seed: int) -> dict[str, Any]:
+def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, seed: int,
+                   policy_delay: int = 1) -> dict[str, Any]:
     import jax
 
     from tqc_jax import TQCConfig, make_tqc
@@ -271,9 +273,10 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
     cfg = TQCConfig(
         n_critics=spec["n_critics"], n_quantiles=spec["n_quantiles"], n_dropped_per_critic=spec["n_dropped_per_critic"],
         critic_hidden=tuple(spec["critic_hidden"]), actor_hidden=tuple(spec["actor_hidden"]), compute_dtype=dtype,
+        policy_delay=policy_delay,
     )
     n_steps, batch = plan.ours_steps[spec["batch"]], spec["batch"]
-    row = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, updates_per_call=n_steps,
+    row = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, policy_delay=policy_delay, updates_per_call=n_steps,
                tqc_config=dataclasses.asdict(cfg), device=jax.devices()[0].device_kind, scan_unroll=plan.unroll)
     env_key = (spec["obs_size"], spec["action_size"])
     if env_key not in buffers:
@@ -314,15 +317,17 @@ def run_ours(rec: Recorder, plan: Plan, seed: int) -> None:
     buffers: dict = {}
     for spec in update_specs(plan, plan.ours_configs, plan.ours_envs):
         for dtype in plan.ours_dtypes[spec["config"]]:
-            if rec.time_left() <= 0:
-                rec.add(dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, error="skipped: time budget spent"))
-                continue
-            try:
-                row = bench_ours_row(spec, dtype, plan, buffers, seed)
-            except Exception as exc:  # noqa: BLE001 - a failed row must not end the run
-                traceback.print_exc()
-                row = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, error=error_text(exc))
-            rec.add(row)
+            for delay in plan.policy_delays:
+                head = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, policy_delay=delay)
+                if rec.time_left() <= 0:
+                    rec.add(dict(head, error="skipped: time budget spent"))
+                    continue
+                try:
+                    row = bench_ours_row(spec, dtype, plan, buffers, seed, delay)
+                except Exception as exc:  # noqa: BLE001 - a failed row must not end the run
+                    traceback.print_exc()
+                    row = dict(head, error=error_text(exc))
+                rec.add(row)
     buffers.clear()
 
 
@@ -621,6 +626,8 @@ def update_table(rows: list[dict[str, Any]]) -> list[str]:
             continue
         critic = "x".join(str(w) for w in r["critic_hidden"])
         note = r.get("error") or r.get("note") or ""
+        if r.get("policy_delay", 1) != 1:
+            note = f"policy_delay {r['policy_delay']}" + (f"; {note}" if note else "")
         if r.get("n_critics_built") not in (None, r["n_critics"]) and not r.get("error"):
             note = note or f"built {r['n_critics_built']} critics"
         lines.append(
@@ -647,10 +654,12 @@ def buffer_table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def find(rows, section: str, env: str, config: str, batch: int | None = None, dtype: str | None = None):
+def find(rows, section: str, env: str, config: str, batch: int | None = None, dtype: str | None = None,
+         policy_delay: int = 1):
     for r in rows:
         if (r["section"], r.get("env"), r.get("config")) == (section, env, config) and r.get("updates_per_s"):
-            if (batch is None or r["batch"] == batch) and (dtype is None or r.get("dtype") == dtype):
+            if (batch is None or r["batch"] == batch) and (dtype is None or r.get("dtype") == dtype) \
+                    and r.get("policy_delay", 1) == policy_delay:
                 return r
     return None
 
@@ -679,6 +688,12 @@ def ratio_lines(rows: list[dict[str, Any]], plan: Plan) -> list[str]:
             )
             parts.append(f"{dtype} {best['samples_per_s']:,.0f} (batch {best['batch']})" if best else f"{dtype} n/a")
         lines.append(f"best samples/s at large batch (paper config), {env}: {', '.join(parts)}")
+    for r in rows:  # what skipping the actor in d - 1 of each d updates buys (a lax.cond per update)
+        if r["section"] == "ours" and r.get("policy_delay", 1) != 1 and r.get("updates_per_s"):
+            base = find(rows, "ours", r["env"], r["config"], r["batch"], r["dtype"])
+            if base:
+                lines.append(f"ratio policy_delay {r['policy_delay']}/1 updates/s at ({r['config']}), {r['env']}, "
+                             f"batch {r['batch']}, {r['dtype']}: {r['updates_per_s'] / base['updates_per_s']:.2f}x")
     return lines
 
 
@@ -729,6 +744,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the 'ours' update loop")
     p.add_argument("--configs", default="a,b,c", help="configs of the 'ours' rows, comma list of a,b,c")
+    p.add_argument("--policy-delays", default="1", help="each 'ours' row at each of these policy_delays, e.g. 1,4 "
+                   "(the actor steps in every d-th update; the others skip it in a lax.cond)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per 'ours' row (default 5, quick 3)")
     p.add_argument("--budget-s", type=float, default=420.0, help="rows that would start later are skipped")
     p.add_argument("--child", choices=sorted(CHILD_BENCH), help=argparse.SUPPRESS)
@@ -747,7 +764,14 @@ def main(argv=None) -> None:
         child_main(args.child, json.loads(args.job))
         return
     plan = make_plan(args.quick, args.repeats)
-    plan = dataclasses.replace(plan, unroll=args.unroll, ours_configs=tuple(args.configs.split(",")))
+    try:
+        delays = tuple(int(v) for v in args.policy_delays.split(","))
+    except ValueError:
+        delays = ()
+    if not delays or min(delays) < 1:
+        raise SystemExit(f"--policy-delays={args.policy_delays!r} is invalid: give integers >= 1, e.g. 1,4")
+    plan = dataclasses.replace(plan, unroll=args.unroll, ours_configs=tuple(args.configs.split(",")),
+                               policy_delays=delays)
     rec = Recorder(Path(args.out), collect_meta(args, plan), args.budget_s)
     log(f"device {rec.meta['device_kind']} ({rec.meta['jax_backend']}); writing to {rec.out_dir}; sections {args.only}")
     runners = {

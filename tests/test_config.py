@@ -31,6 +31,9 @@ BAD_TQC = [
     ("huber_kappa", 0.0),
     ("truncate_actor", None),
     ("compute_dtype", "float16"),
+    ("policy_delay", 0),
+    ("policy_delay", 2.0),
+    ("policy_delay", True),
 ]
 
 

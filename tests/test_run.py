@@ -104,16 +104,19 @@ def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
 
 
 def test_algo_sac_trains_through_the_config(tmp_path):
-    """algo=sac (the clipped double-Q baseline) through the same CLI config and run directory as TQC."""
+    """algo=sac (the clipped double-Q baseline) through the same CLI config and run directory as TQC, with
+    the actor delayed (algo.policy_delay=2: half of each iteration's 32 updates step it)."""
     from hydra import compose, initialize_config_dir
 
     overrides = [o for o in TINY if not o.startswith("algo.n_quantiles")]  # SAC has no atoms
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
-        cfg = compose("config", overrides=overrides + [f"run_dir={tmp_path / 'sac'}", "algo=sac", "total_env_steps=512"])
+        cfg = compose("config", overrides=overrides + [f"run_dir={tmp_path / 'sac'}", "algo=sac", "total_env_steps=512",
+                                                "algo.policy_delay=2"])
     assert cfg.algo.name == "sac" and "n_quantiles" not in cfg.algo
     run_dir = run(cfg)
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [r["env_steps"] for r in rows] == ["512"] and np.isfinite(float(rows[-1]["critic_loss"]))
+    assert float(rows[-1]["actor_updated"]) == 0.5 and float(rows[-1]["actor_loss"]) != 0.0
     assert "n_kept_atoms" not in rows[-1]  # TQC's truncation metrics: not SAC's
     assert load_policy(run_dir)(np.zeros((2, 3), np.float32)).shape == (2, 1)
 

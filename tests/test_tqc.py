@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import ACT, OBS, agent_for, jit_update, random_batch, tiny_tqc, tree_allclose, tree_equal
+from conftest import ACT, OBS, agent_for, jit_update, random_batch, tiny_sac, tiny_tqc, tree_allclose, tree_equal
 
 from tqc_jax import Transition, make_tqc
 from tqc_jax.networks import sample_tanh_gaussian
@@ -258,3 +258,56 @@ def test_state_round_trips_through_donation(key):
         state, _ = step(state, random_batch(jax.random.key(i)))
     assert int(state.step) == 3
     assert isinstance(random_batch(key), Transition)
+
+
+@pytest.mark.parametrize("algo", ["tqc", "sac"])
+def test_policy_delay_steps_the_actor_in_every_dth_update_only(key, algo):
+    """policy_delay=3: updates 1 and 2 step the critics exactly as policy_delay=1 would and leave the actor, the
+    temperature and their optimisers untouched; update 3 is policy_delay=1's update of the same state."""
+    make_cfg = tiny_tqc if algo == "tqc" else tiny_sac
+    delayed, every = jit_update(make_cfg(policy_delay=3)), jit_update(make_cfg())
+    state = agent_for(make_cfg(policy_delay=3)).init(key)
+    actor_fields = ("actor_params", "actor_opt_state", "log_alpha", "alpha_opt_state")
+    for i in range(6):
+        batch = random_batch(jax.random.key(10 + i))
+        new, metrics = delayed(state, batch)
+        ref, ref_metrics = every(state, batch)
+        if i % 3 == 2:
+            assert tree_allclose(new, ref, rtol=1e-6, atol=1e-7)
+            for name in ("actor_loss", "alpha_loss", "entropy", "critic_loss"):
+                np.testing.assert_allclose(metrics[name], ref_metrics[name], rtol=1e-6, atol=1e-7)
+            assert float(metrics["actor_updated"]) == 1.0
+        else:
+            for field in actor_fields:
+                assert tree_equal(getattr(new, field), getattr(state, field)), (i, field)
+            for field in ("critic_params", "target_critic_params", "critic_opt_state", "step", "key"):
+                assert tree_allclose(getattr(new, field), getattr(ref, field), rtol=1e-6, atol=1e-7), (i, field)
+            np.testing.assert_allclose(metrics["critic_loss"], ref_metrics["critic_loss"], rtol=1e-6)
+            assert float(metrics["actor_updated"]) == 0.0 and float(metrics["actor_loss"]) == 0.0
+        state = new
+    assert int(state.step) == 6
+
+
+def test_policy_delay_under_vmap_and_the_scan_mean(key):
+    """Lanes (a batched step counter makes the cond a select) give each seed's own run; a scan's mean of the actor
+    metrics is over the updates whose actor stepped, the other metrics over all."""
+    from tqc_jax.agent import mean_metrics
+
+    cfg = tiny_tqc(policy_delay=2)
+    tqc, update = agent_for(cfg), jit_update(cfg)
+    keys = jax.random.split(key, 2)
+    batches = random_batch(jax.random.key(3), lead=(4,))
+    lanes, lane_metrics = jax.jit(jax.vmap(lambda s: jax.lax.scan(tqc.update_fn, s, batches)))(jax.vmap(tqc.init)(keys))
+    alone, per_update = tqc.init(keys[1]), []
+    for i in range(4):
+        alone, m = update(alone, jax.tree.map(lambda x: x[i], batches))
+        per_update.append(m)
+    assert tree_allclose(jax.tree.map(lambda x: x[1], lanes), alone, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(lane_metrics["actor_updated"][1], [0.0, 1.0, 0.0, 1.0])
+    means = mean_metrics(jax.tree.map(lambda x: x[1], lane_metrics))
+    np.testing.assert_allclose(means["actor_loss"], np.mean([per_update[1]["actor_loss"], per_update[3]["actor_loss"]]),
+                               rtol=1e-5)
+    np.testing.assert_allclose(means["critic_loss"], np.mean([m["critic_loss"] for m in per_update]), rtol=1e-5)
+    np.testing.assert_allclose(means["actor_updated"], 0.5)
+    none = mean_metrics({"actor_loss": jnp.zeros(3), "actor_updated": jnp.zeros(3)})
+    assert float(none["actor_loss"]) == 0.0  # no actor step in the scan: 0, not NaN

@@ -4,7 +4,12 @@ An algorithm (tqc.py, sac.py) supplies only its critic ensemble, its critic loss
 actor maximises; `make_agent` builds the pure `init`, `update_fn` and `act` around them.
 Order within one step, as in the official TQC code: critic → target update → actor → temperature.
 The critic target and the actor loss use the temperature from before the step; the actor loss
-uses the critic just updated.
+uses the critic just updated. With `policy_delay` d > 1 the actor and the temperature step only in
+every d-th update (the last of each d, as TD3's delayed policy updates; SBX's `policy_delay`): at a
+UTD of d, the actor then steps once per env step while the critics step d times, REDQ's and DroQ's
+recipe. The other updates skip their computation (a `lax.cond`; under a `vmap` over lanes both
+branches run) and report the actor metrics as 0 with `actor_updated` 0; `mean_metrics` averages the
+actor metrics of a scan over its actor updates only.
 """
 
 from __future__ import annotations
@@ -185,23 +190,38 @@ def make_agent(
             value = actor_value(critic.apply(critic_params, batch.obs, action), hp)  # (B,)
             return losses.actor_loss(alpha, log_prob, value), log_prob
 
-        (actor_loss_value, log_prob), actor_grads = jax.value_and_grad(actor_objective, has_aux=True)(
-            state.actor_params
-        )
-        actor_params, actor_opt_state = _adam_step(
-            adam, actor_grads, state.actor_opt_state, state.actor_params, hp.actor_lr
-        )
+        def actor_step(_):
+            (actor_loss_value, log_prob), actor_grads = jax.value_and_grad(actor_objective, has_aux=True)(
+                state.actor_params
+            )
+            actor_params, actor_opt_state = _adam_step(
+                adam, actor_grads, state.actor_opt_state, state.actor_params, hp.actor_lr
+            )
+            if cfg.autotune_alpha:
+                alpha_loss, alpha_grad = jax.value_and_grad(losses.temperature_loss)(
+                    state.log_alpha, log_prob, hp.target_entropy
+                )
+                log_alpha, alpha_opt_state = _adam_step(
+                    adam, alpha_grad, state.alpha_opt_state, state.log_alpha, hp.alpha_lr
+                )
+            else:  # fixed temperature (possibly 0, where log α = −inf would make the loss NaN)
+                alpha_loss = jnp.zeros((), jnp.float32)
+                log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
+            return (actor_params, actor_opt_state, log_alpha, alpha_opt_state), (
+                actor_loss_value, alpha_loss, -jnp.mean(log_prob), jnp.ones((), jnp.float32))
 
-        if cfg.autotune_alpha:
-            alpha_loss, alpha_grad = jax.value_and_grad(losses.temperature_loss)(
-                state.log_alpha, log_prob, hp.target_entropy
-            )
-            log_alpha, alpha_opt_state = _adam_step(
-                adam, alpha_grad, state.alpha_opt_state, state.log_alpha, hp.alpha_lr
-            )
-        else:  # fixed temperature (possibly 0, where log α = −inf would make the loss NaN)
-            alpha_loss = jnp.zeros((), jnp.float32)
-            log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
+        def skip_actor(_):
+            zero = jnp.zeros((), jnp.float32)
+            return (state.actor_params, state.actor_opt_state, state.log_alpha, state.alpha_opt_state), (
+                zero, zero, zero, zero)
+
+        if cfg.policy_delay == 1:
+            actor_part, actor_metrics = actor_step(None)
+        else:
+            actor_part, actor_metrics = jax.lax.cond(
+                (state.step + 1) % cfg.policy_delay == 0, actor_step, skip_actor, None)
+        actor_params, actor_opt_state, log_alpha, alpha_opt_state = actor_part
+        actor_loss_value, alpha_loss, entropy, actor_updated = actor_metrics
 
         new_state = AgentState(
             actor_params=actor_params,
@@ -220,7 +240,8 @@ def make_agent(
             "actor_loss": actor_loss_value,
             "alpha_loss": alpha_loss,
             "alpha": alpha,
-            "entropy": -jnp.mean(log_prob),
+            "entropy": entropy,
+            "actor_updated": actor_updated,
             **critic_metrics,
         }
         return new_state, metrics
@@ -243,6 +264,22 @@ def make_agent(
         actor=actor,
         critic=critic,
     )
+
+
+# the metrics an update reports only when its actor steps (policy_delay); 0 in the others
+ACTOR_METRICS = ("actor_loss", "alpha_loss", "entropy")
+
+
+def mean_metrics(metrics: Metrics) -> Metrics:
+    """The mean over the leading (scan) axis of stacked update metrics; the actor's metrics are averaged over
+    the updates whose actor stepped (`actor_updated`), 0 where none did."""
+    means = {k: jnp.mean(v, axis=0) for k, v in metrics.items()}
+    if "actor_updated" in metrics:
+        count = jnp.sum(metrics["actor_updated"], axis=0)
+        for k in ACTOR_METRICS:
+            if k in metrics:
+                means[k] = jnp.sum(metrics[k], axis=0) / jnp.maximum(count, 1.0)
+    return means
 
 
 def default_hparams(cfg: _ActorCriticConfig, action_size: int, **extra) -> HParams:

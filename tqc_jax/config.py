@@ -83,6 +83,7 @@ class _ActorCriticConfig:
     autotune_alpha: bool = True
     target_entropy: float | None = None  # None -> -action_size
     compute_dtype: str = "float32"  # "bfloat16": bf16 matmul operands, fp32 accumulation and params
+    policy_delay: int = 1  # the actor and temperature step in every policy_delay-th update (TD3, SBX)
 
     def __post_init__(self) -> None:
         # tuples survive Hydra/OmegaConf lists; store the normalised form on the frozen instance
@@ -98,6 +99,7 @@ class _ActorCriticConfig:
             _check_real("init_alpha", self.init_alpha, 0.0, 1e6, lo_open=False, hi_open=False)
         if self.target_entropy is not None:
             check_hparam("target_entropy", "target_entropy", self.target_entropy)
+        _check_int("policy_delay", self.policy_delay, 1)
         if self.compute_dtype not in _COMPUTE_DTYPES:
             _fail("compute_dtype", self.compute_dtype, f"must be one of {_COMPUTE_DTYPES}")
 

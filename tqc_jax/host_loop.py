@@ -51,7 +51,7 @@ import numpy as np
 from jax.experimental import io_callback
 
 from tqc_jax import buffer
-from tqc_jax.agent import Agent, AgentState, Transition
+from tqc_jax.agent import Agent, AgentState, Transition, mean_metrics
 from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
 from tqc_jax.train import RunningStats, n_step_sums
@@ -370,7 +370,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         normalize = normalizer(stats)
         batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
         agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
-        return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return agent_state, mean_metrics(metrics)
 
     def store(buffer_state, stats, key, packed):
         """packed (n, row_size + 1): the rows and the keep-mask column, stored; the key split in here (an

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from tqc_jax import buffer
-from tqc_jax.agent import Agent, AgentState, Transition
+from tqc_jax.agent import Agent, AgentState, Transition, mean_metrics
 from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
 
@@ -261,7 +261,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         normalize = normalizer(state.obs_stats)
         batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
         agent_state, metrics = jax.lax.scan(agent.update_fn, state.agent, batches, unroll=cfg.scan_unroll)
-        return agent_state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return agent_state, mean_metrics(metrics)
 
     def collect_steps(state: TrainState):
         start = state.env_steps

@@ -13,3 +13,4 @@ init_alpha: 1.0
 autotune_alpha: true
 target_entropy: null
 compute_dtype: float32
+policy_delay: 1  # the actor and temperature step in every policy_delay-th update (TD3; SBX policy_delay)

@@ -17,3 +17,4 @@ target_entropy: null
 huber_kappa: 1.0
 truncate_actor: false
 compute_dtype: float32
+policy_delay: 1  # the actor and temperature step in every policy_delay-th update (TD3; SBX policy_delay)

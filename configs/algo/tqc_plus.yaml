@@ -21,6 +21,7 @@ algo:
   huber_kappa: 1.0
   truncate_actor: false
   compute_dtype: float32
+  policy_delay: 1  # the actor and temperature step in every policy_delay-th update (TD3; SBX policy_delay)
 utd: 4.0
 batch_size: 256
 batch_size_start: 32
