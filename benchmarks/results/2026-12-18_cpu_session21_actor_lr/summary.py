@@ -1,5 +1,5 @@
-"""Session 21's table: algo.actor_lr=1e-4 against the default (3e-4) and session 20's target_entropy=-6 on the same
-BipedalWalker probe (N = 2 critics of 2x256, 3-step returns), seeds 0-3, up to 22,000 and 33,000 env steps.
+"""Session 21's tables: algo.actor_lr=1e-4 against the default (3e-4) and session 20's target_entropy=-6, and
+algo.policy_delay=4 (the actor stepped once per env step at UTD 4) against the default, on the same BipedalWalker probe (N = 2 critics of 2x256, 3-step returns), seeds 0-3, up to 22,000 and 33,000 env steps.
 Run from the repo root: python benchmarks/results/<this dir>/summary.py"""
 import csv
 from pathlib import Path
@@ -13,6 +13,7 @@ base = {0: res / "2026-12-17_cpu_session17_bipedal_nstep_probe/n3_s0_episodes.cs
 valid = {0: 22000, 1: 34000, 2: 33000, 3: 34000}
 te6 = {s: res / f"2026-12-17_cpu_session20_policy_noise/te6_s{s}_episodes.csv" for s in range(4)}
 alr = {s: here / f"alr1e-4_s{s}_episodes.csv" for s in range(4)}
+pd4 = {s: here / f"pd4_s{s}_episodes.csv" for s in range(4)}
 
 
 def row(path, upto):
@@ -28,12 +29,18 @@ def row(path, upto):
             sum(v >= 300 for v in ret), falls)
 
 
-print("| setting | seed | up to step | episodes | first return > 0: episode (step) | first > 200 | best "
-      "return | best last-10 mean (episode) | episodes ≥ 300 | falls after the first ≥ 250 |")
-print("|---|---|---|---|---|---|---|---|---|---|")
-for upto in (22000, 33000):
-    for s in range(4):
-        for name, path in (("default", base[s]), ("target_entropy −6", te6[s]), ("actor_lr 1e-4", alr[s])):
-            if name == "default" and upto > valid[s]:
-                continue
-            print(f"| {name} | {s} | {upto:,} | " + " | ".join(str(v) for v in row(path, upto)) + " |")
+def table(settings):
+    print("| setting | seed | up to step | episodes | first return > 0: episode (step) | first > 200 | best "
+          "return | best last-10 mean (episode) | episodes ≥ 300 | falls after the first ≥ 250 |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for upto in (22000, 33000):
+        for s in range(4):
+            for name, paths in settings:
+                if (name == "default" and upto > valid[s]) or not paths[s].exists():
+                    continue
+                print(f"| {name} | {s} | {upto:,} | " + " | ".join(str(v) for v in row(paths[s], upto)) + " |")
+
+
+table((("default", base), ("target_entropy −6", te6), ("actor_lr 1e-4", alr)))
+print()
+table((("default", base), ("actor_lr 1e-4", alr), ("policy_delay 4", pd4)))
