@@ -3,8 +3,9 @@
 # stepped once per env step (algo.policy_delay = utd, REDQ's and DroQ's recipe; session 21), against the same
 # settings with policy_delay 1 in bipedal_nstep_scan.sh's bw_n3 (run that in another call: sharing the GPU, only
 # episodes and env steps compare, not wall-clock):
-#   ut:    update_throughput.py's 'ours' rows at (a) and (b), float32, policy_delay 1 and 4 (about 1 minute): what
-#          the lax.cond that skips the actor costs or saves per update on the GPU;
+#   ut:    update_throughput.py's 'ours' rows at (a) and (b), both envs and compute dtypes, policy_delay 1 and 4,
+#          as many as 90 s allow (rows past it are recorded as skipped): what the lax.cond that skips the actor
+#          costs or saves per update on the GPU;
 #   pd4:   easy, 5 seeds as lanes, algo=tqc_plus with 3-step returns in scan mode, utd 4, policy_delay 4;
 #   pd16:  the same at utd 16, policy_delay 16 (the critics take 4x the updates per env step of pd4, the actor the
 #          same one).
