@@ -3,7 +3,9 @@
 What it measures
   ours    updates/s and samples/s (= updates/s x batch) of ONE jitted call that samples (K, batch)
           transitions from the device replay buffer (`buffer.sample`, one gather) and runs
-          `jax.lax.scan(agent.update_fn, state, batches)`, the agent state donated. Compile time
+          `agent.scan_updates(state, batches)` (the trainers' scan of `update_fn`; with `--policy-delays`
+          above 1 also `--delay-scans cond`, the plain `lax.scan` of update_fn with its per-update
+          `lax.cond`, and `--lanes S` vmaps S seeds, as the host loop's lanes), the agent state donated. Compile time
           (trace + lower + compile, AOT) is reported apart; the call time is the median of several
           calls after one warm-up call, each ended by `jax.block_until_ready`.
           Configs, each at ant size (obs 27, act 8) and humanoid size (obs 244, act 17), each in
@@ -96,6 +98,10 @@ class Plan:
     unroll: int = 1  # lax.scan unroll of the update loop in the 'ours' rows
     ours_configs: tuple[str, ...] = ("a", "b", "c")
     policy_delays: tuple[int, ...] = (1,)  # each 'ours' row at each of these `policy_delay`s
+    # with policy_delay > 1, each 'ours' row with each of these update scans: "grouped" = agent.scan_updates (what
+    # the trainers run: groups of d updates, no cond), "cond" = lax.scan of update_fn (a lax.cond per update)
+    delay_scans: tuple[str, ...] = ("grouped",)
+    lanes: int = 1  # 'ours' rows: this many seeds vmapped in one program (the host loop's lanes)
     ours_envs: dict[str, tuple[str, ...]] = dataclasses.field(  # config label -> envs of the 'ours' rows
         default_factory=lambda: {label: tuple(ENVS) for label in NETS}
     )
@@ -250,23 +256,32 @@ def filled_buffer(rows: int, obs_size: int, act_size: int, seed: int):
     return buffer.add(state, random_transitions(jax.random.key(seed + 1), rows, obs_size, act_size))
 
 
-def make_train_call(agent, n_steps: int, batch: int, unroll: int = 1) -> Callable:
-    """(agent_state, buffer_state, key) -> (agent_state, last metrics): sample (K, batch), scan K updates."""
+def make_train_call(agent, n_steps: int, batch: int, unroll: int = 1, lanes: int = 1,
+                    scan: str = "grouped") -> Callable:
+    """(agent_state, buffer_state, key) -> (agent_state, last metrics): sample (K, batch), scan K updates
+    (scan "grouped": agent.scan_updates, as the trainers; "cond": lax.scan of update_fn). With lanes > 1 the state
+    and the key have a leading lane axis and the call is vmapped over it (one shared buffer)."""
     import jax
 
     from tqc_jax import buffer
 
     def train_call(agent_state, buffer_state, key):
         batches = buffer.sample(buffer_state, key, (n_steps, batch))
-        agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=unroll)
+        if scan == "cond":
+            agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=unroll)
+        else:
+            agent_state, metrics = agent.scan_updates(agent_state, batches, unroll=unroll)
         return agent_state, jax.tree.map(lambda m: m[-1], metrics)
 
+    if lanes > 1:
+        train_call = jax.vmap(train_call, in_axes=(0, None, 0))
     return jax.jit(train_call, donate_argnums=0)
 
 
 def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, seed: int,
-                   policy_delay: int = 1) -> dict[str, Any]:
+                   policy_delay: int = 1, scan: str = "grouped") -> dict[str, Any]:
     import jax
+    import numpy as np
 
     from tqc_jax import TQCConfig, make_tqc
 
@@ -277,7 +292,8 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
     )
     n_steps, batch = plan.ours_steps[spec["batch"]], spec["batch"]
     row = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, policy_delay=policy_delay, updates_per_call=n_steps,
-               tqc_config=dataclasses.asdict(cfg), device=jax.devices()[0].device_kind, scan_unroll=plan.unroll)
+               tqc_config=dataclasses.asdict(cfg), device=jax.devices()[0].device_kind, scan_unroll=plan.unroll,
+               delay_scan=scan, lanes=plan.lanes)
     env_key = (spec["obs_size"], spec["action_size"])
     if env_key not in buffers:
         buffers[env_key] = jax.block_until_ready(filled_buffer(plan.buffer_rows, *env_key, seed))
@@ -285,10 +301,16 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
     row["buffer_rows"] = int(buffer_state.size)
 
     agent = make_tqc(cfg, spec["obs_size"], spec["action_size"])
-    state = agent.init(jax.random.key(seed))
-    keys = jax.random.split(jax.random.key(seed + 2), plan.repeats + 1)
+    lanes = plan.lanes
+    if lanes > 1:  # one state and one sampling key per lane
+        state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(seed), lanes))
+        keys = jax.random.split(jax.random.key(seed + 2), (plan.repeats + 1, lanes))
+    else:
+        state = agent.init(jax.random.key(seed))
+        keys = jax.random.split(jax.random.key(seed + 2), plan.repeats + 1)
     start = time.perf_counter()
-    compiled = make_train_call(agent, n_steps, batch, plan.unroll).lower(state, buffer_state, keys[0]).compile()
+    compiled = make_train_call(agent, n_steps, batch, plan.unroll, lanes, scan).lower(
+        state, buffer_state, keys[0]).compile()
     row["compile_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -299,9 +321,9 @@ def bench_ours_row(spec: dict[str, Any], dtype: str, plan: Plan, buffers: dict, 
         start = time.perf_counter()
         state, metrics = jax.block_until_ready(compiled(state, buffer_state, key))
         times.append(time.perf_counter() - start)
-    finish_update_row(row, times, n_steps, batch)
-    row["final_critic_loss"] = float(metrics["critic_loss"])
-    row["final_step"] = int(state.step)
+    finish_update_row(row, times, n_steps * lanes, batch)  # with lanes: all lanes' updates
+    row["final_critic_loss"] = float(np.mean(metrics["critic_loss"]))
+    row["final_step"] = int(np.max(state.step))
     return row
 
 
@@ -313,17 +335,20 @@ def finish_update_row(row: dict[str, Any], times: list[float], n_steps: int, bat
 
 
 def run_ours(rec: Recorder, plan: Plan, seed: int) -> None:
-    rec.section("ours (tqc_jax): sample (K, batch) from the device buffer + lax.scan of update_fn, one jit")
+    rec.section("ours (tqc_jax): sample (K, batch) from the device buffer + agent.scan_updates (the trainers' scan of "
+                "update_fn), one jit")
     buffers: dict = {}
     for spec in update_specs(plan, plan.ours_configs, plan.ours_envs):
         for dtype in plan.ours_dtypes[spec["config"]]:
-            for delay in plan.policy_delays:
-                head = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, policy_delay=delay)
+            for delay, scan in [(d, sc) for d in plan.policy_delays
+                                for sc in (plan.delay_scans if d > 1 else ("grouped",))]:
+                head = dict(section="ours", impl="tqc_jax", **spec, dtype=dtype, policy_delay=delay, delay_scan=scan,
+                            lanes=plan.lanes)
                 if rec.time_left() <= 0:
                     rec.add(dict(head, error="skipped: time budget spent"))
                     continue
                 try:
-                    row = bench_ours_row(spec, dtype, plan, buffers, seed, delay)
+                    row = bench_ours_row(spec, dtype, plan, buffers, seed, delay, scan)
                 except Exception as exc:  # noqa: BLE001 - a failed row must not end the run
                     traceback.print_exc()
                     row = dict(head, error=error_text(exc))
@@ -627,7 +652,9 @@ def update_table(rows: list[dict[str, Any]]) -> list[str]:
         critic = "x".join(str(w) for w in r["critic_hidden"])
         note = r.get("error") or r.get("note") or ""
         if r.get("policy_delay", 1) != 1:
-            note = f"policy_delay {r['policy_delay']}" + (f"; {note}" if note else "")
+            note = f"policy_delay {r['policy_delay']} ({r.get('delay_scan', 'cond')} scan)" + (f"; {note}" if note else "")
+        if r.get("lanes", 1) > 1:
+            note = f"{r['lanes']} lanes, updates/s of all" + (f"; {note}" if note else "")
         if r.get("n_critics_built") not in (None, r["n_critics"]) and not r.get("error"):
             note = note or f"built {r['n_critics_built']} critics"
         lines.append(
@@ -655,11 +682,11 @@ def buffer_table(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def find(rows, section: str, env: str, config: str, batch: int | None = None, dtype: str | None = None,
-         policy_delay: int = 1):
+         policy_delay: int = 1, delay_scan: str = "grouped"):
     for r in rows:
         if (r["section"], r.get("env"), r.get("config")) == (section, env, config) and r.get("updates_per_s"):
             if (batch is None or r["batch"] == batch) and (dtype is None or r.get("dtype") == dtype) \
-                    and r.get("policy_delay", 1) == policy_delay:
+                    and r.get("policy_delay", 1) == policy_delay and r.get("delay_scan", "grouped") == delay_scan:
                 return r
     return None
 
@@ -688,12 +715,14 @@ def ratio_lines(rows: list[dict[str, Any]], plan: Plan) -> list[str]:
             )
             parts.append(f"{dtype} {best['samples_per_s']:,.0f} (batch {best['batch']})" if best else f"{dtype} n/a")
         lines.append(f"best samples/s at large batch (paper config), {env}: {', '.join(parts)}")
-    for r in rows:  # what skipping the actor in d - 1 of each d updates buys (a lax.cond per update)
+    for r in rows:  # what skipping the actor in d - 1 of each d updates buys (grouped scan, or a lax.cond per update)
         if r["section"] == "ours" and r.get("policy_delay", 1) != 1 and r.get("updates_per_s"):
             base = find(rows, "ours", r["env"], r["config"], r["batch"], r["dtype"])
+            lanes = f", {r['lanes']} lanes" if r.get("lanes", 1) > 1 else ""
             if base:
-                lines.append(f"ratio policy_delay {r['policy_delay']}/1 updates/s at ({r['config']}), {r['env']}, "
-                             f"batch {r['batch']}, {r['dtype']}: {r['updates_per_s'] / base['updates_per_s']:.2f}x")
+                lines.append(f"ratio policy_delay {r['policy_delay']} ({r.get('delay_scan', 'cond')} scan)/1 updates/s"
+                             f" at ({r['config']}), {r['env']}, batch {r['batch']}, {r['dtype']}{lanes}: "
+                             f"{r['updates_per_s'] / base['updates_per_s']:.2f}x")
     return lines
 
 
@@ -745,7 +774,10 @@ def parse_args(argv=None):
     p.add_argument("--unroll", type=int, default=1, help="lax.scan unroll of the 'ours' update loop")
     p.add_argument("--configs", default="a,b,c", help="configs of the 'ours' rows, comma list of a,b,c")
     p.add_argument("--policy-delays", default="1", help="each 'ours' row at each of these policy_delays, e.g. 1,4 "
-                   "(the actor steps in every d-th update; the others skip it in a lax.cond)")
+                   "(the actor steps in every d-th update; the others skip it)")
+    p.add_argument("--delay-scans", default="grouped", help="with policy_delay > 1, each row with each of these "
+                   "update scans: grouped (agent.scan_updates, as the trainers) and/or cond (lax.scan of update_fn)")
+    p.add_argument("--lanes", type=int, default=1, help="'ours' rows: seeds vmapped in one program (default 1)")
     p.add_argument("--repeats", type=int, default=None, help="timed calls per 'ours' row (default 5, quick 3)")
     p.add_argument("--budget-s", type=float, default=420.0, help="rows that would start later are skipped")
     p.add_argument("--child", choices=sorted(CHILD_BENCH), help=argparse.SUPPRESS)
@@ -770,8 +802,13 @@ def main(argv=None) -> None:
         delays = ()
     if not delays or min(delays) < 1:
         raise SystemExit(f"--policy-delays={args.policy_delays!r} is invalid: give integers >= 1, e.g. 1,4")
+    scans = tuple(v.strip() for v in args.delay_scans.split(",") if v.strip())
+    if not scans or set(scans) - {"grouped", "cond"}:
+        raise SystemExit(f"--delay-scans={args.delay_scans!r} is invalid: give grouped and/or cond, e.g. grouped,cond")
+    if args.lanes < 1:
+        raise SystemExit(f"--lanes={args.lanes} is invalid: give an integer >= 1")
     plan = dataclasses.replace(plan, unroll=args.unroll, ours_configs=tuple(args.configs.split(",")),
-                               policy_delays=delays)
+                               policy_delays=delays, delay_scans=scans, lanes=args.lanes)
     rec = Recorder(Path(args.out), collect_meta(args, plan), args.budget_s)
     log(f"device {rec.meta['device_kind']} ({rec.meta['jax_backend']}); writing to {rec.out_dir}; sections {args.only}")
     runners = {

@@ -288,6 +288,70 @@ def test_policy_delay_steps_the_actor_in_every_dth_update_only(key, algo):
     assert int(state.step) == 6
 
 
+@pytest.mark.parametrize("algo", ["tqc", "sac"])
+def test_scan_updates_in_groups_equals_scanning_update_fn(key, algo):
+    """scan_updates with policy_delay 3 over 6 batches (two groups of 3, no cond) gives update_fn's scan: the same
+    state and per-update metrics, the actor stepping in updates 3 and 6; over 4 batches (not a multiple of 3) it
+    is update_fn's scan as it is; with lanes, each lane is that seed alone."""
+    make_cfg = tiny_tqc if algo == "tqc" else tiny_sac
+    agent = agent_for(make_cfg(policy_delay=3))
+    state = agent.init(key)
+    for k in (6, 4):
+        batches = random_batch(jax.random.key(20 + k), lead=(k,))
+        grouped, grouped_metrics = jax.jit(agent.scan_updates)(state, batches)
+        ref, ref_metrics = jax.jit(lambda s, b: jax.lax.scan(agent.update_fn, s, b))(state, batches)
+        assert tree_allclose(grouped, ref, rtol=1e-6, atol=1e-7), k
+        assert set(grouped_metrics) == set(ref_metrics)
+        for name in ref_metrics:
+            assert grouped_metrics[name].shape == ref_metrics[name].shape and ref_metrics[name].shape[0] == k, name
+            np.testing.assert_allclose(grouped_metrics[name], ref_metrics[name], rtol=1e-6, atol=1e-7, err_msg=name)
+        assert int(grouped.step) == k
+    np.testing.assert_array_equal(grouped_metrics["actor_updated"], [0, 0, 1, 0])
+    batches = random_batch(jax.random.key(7), lead=(6,))
+    keys = jax.random.split(key, 2)
+    lanes, lane_metrics = jax.jit(jax.vmap(agent.scan_updates, in_axes=(0, None)))(jax.vmap(agent.init)(keys), batches)
+    alone, alone_metrics = jax.jit(agent.scan_updates)(agent.init(keys[1]), batches)
+    assert tree_allclose(jax.tree.map(lambda x: x[1], lanes), alone, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(lane_metrics["actor_updated"][1], [0, 0, 1, 0, 0, 1])
+    np.testing.assert_allclose(lane_metrics["actor_loss"][1], alone_metrics["actor_loss"], rtol=1e-5, atol=1e-6)
+
+
+def executed(jaxpr, name: str) -> int:
+    """How many `name` equations one run of the program executes: a scan's body times its length, a cond's
+    costliest branch, any other inner program once."""
+    total = 0
+    for eqn in jaxpr.eqns:
+        total += eqn.primitive.name == name
+        subs = [p.jaxpr if hasattr(p, "jaxpr") else p for v in eqn.params.values()
+                for p in (v if isinstance(v, (tuple, list)) else (v,)) if hasattr(p, "eqns") or hasattr(p, "jaxpr")]
+        counts = [executed(sub, name) for sub in subs]
+        if eqn.primitive.name == "scan":
+            total += eqn.params["length"] * sum(counts)
+        elif eqn.primitive.name == "cond":
+            total += max(counts)
+        else:
+            total += sum(counts)
+    return total
+
+
+def test_scan_updates_in_groups_skips_the_actor_by_structure_also_under_vmap(key):
+    """The grouped scan needs no cond, and over lanes (a vmap, where update_fn's cond becomes a select that runs
+    both branches) it executes fewer matrix products than update_fn's scan: the critic-only updates do not
+    hold the actor's; vmapping it adds none."""
+    agent = agent_for(tiny_tqc(policy_delay=4))
+    state, batches = agent.init(key), random_batch(jax.random.key(1), lead=(8,))
+    states = jax.vmap(agent.init)(jax.random.split(key, 2))
+    plain = lambda s, b: jax.lax.scan(agent.update_fn, s, b)  # noqa: E731
+    grouped_one = jax.make_jaxpr(agent.scan_updates)(state, batches).jaxpr
+    grouped_lanes = jax.make_jaxpr(jax.vmap(agent.scan_updates, in_axes=(0, None)))(states, batches).jaxpr
+    plain_one = jax.make_jaxpr(plain)(state, batches).jaxpr
+    plain_lanes = jax.make_jaxpr(jax.vmap(plain, in_axes=(0, None)))(states, batches).jaxpr
+    assert executed(grouped_one, "cond") == 0 and executed(plain_one, "cond") == 8
+    dots = {name: executed(j, "dot_general") for name, j in
+            [("grouped_one", grouped_one), ("grouped_lanes", grouped_lanes), ("plain_lanes", plain_lanes)]}
+    assert dots["grouped_lanes"] == dots["grouped_one"] < dots["plain_lanes"], dots
+
+
 def test_policy_delay_under_vmap_and_the_scan_mean(key):
     """Lanes (a batched step counter makes the cond a select) give each seed's own run; a scan's mean of the actor
     metrics is over the updates whose actor stepped, the other metrics over all."""

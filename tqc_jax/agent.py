@@ -7,13 +7,16 @@ The critic target and the actor loss use the temperature from before the step; t
 uses the critic just updated. With `policy_delay` d > 1 the actor and the temperature step only in
 every d-th update (the last of each d, as TD3's delayed policy updates; SBX's `policy_delay`): at a
 UTD of d, the actor then steps once per env step while the critics step d times, REDQ's and DroQ's
-recipe. The other updates skip their computation (a `lax.cond`; under a `vmap` over lanes both
-branches run) and report the actor metrics as 0 with `actor_updated` 0; `mean_metrics` averages the
-actor metrics of a scan over its actor updates only.
+recipe. The other updates skip their computation and report the actor metrics as 0 with
+`actor_updated` 0: `update_fn` by a `lax.cond` on the step (under a `vmap` over lanes both branches
+run), `scan_updates` (what the trainers call) by scanning groups of d updates, the last with the
+actor, with no cond at all. `mean_metrics` averages the actor metrics of a scan over its actor
+updates only.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -73,6 +76,8 @@ class Agent(NamedTuple):
 
     init: Callable[..., AgentState]  # init(key, hparams=None) -> AgentState
     update_fn: Callable[[AgentState, Transition], tuple[AgentState, Metrics]]
+    # scan_updates(state, batches (k, B, ...), unroll=1) -> (state, metrics (k, ...)): k updates, policy_delay-aware
+    scan_updates: Callable[..., tuple[AgentState, Metrics]]
     act: Callable[..., jax.Array]  # act(actor_params, obs, key=None, deterministic=False)
     critic_loss: Callable[..., tuple[jax.Array, Metrics]]
     hparams: HParams  # defaults from the config, as numbers (not yet arrays)
@@ -169,7 +174,8 @@ def make_agent(
             key=key,
         )
 
-    def update_fn(state: AgentState, batch: Transition) -> tuple[AgentState, Metrics]:
+    def update(state: AgentState, batch: Transition, actor_mode: str) -> tuple[AgentState, Metrics]:
+        """One update; actor_mode (static): "always" steps the actor, "never" does not, "cond" by the step."""
         check_batch(batch, obs_size, action_size)
         hp = state.hparams
         key, target_key, actor_key = jax.random.split(state.key, 3)
@@ -215,8 +221,10 @@ def make_agent(
             return (state.actor_params, state.actor_opt_state, state.log_alpha, state.alpha_opt_state), (
                 zero, zero, zero, zero)
 
-        if cfg.policy_delay == 1:
+        if actor_mode == "always":
             actor_part, actor_metrics = actor_step(None)
+        elif actor_mode == "never":
+            actor_part, actor_metrics = skip_actor(None)
         else:
             actor_part, actor_metrics = jax.lax.cond(
                 (state.step + 1) % cfg.policy_delay == 0, actor_step, skip_actor, None)
@@ -246,6 +254,35 @@ def make_agent(
         }
         return new_state, metrics
 
+    d = cfg.policy_delay
+
+    def update_fn(state: AgentState, batch: Transition) -> tuple[AgentState, Metrics]:
+        """One update of the state on one batch (the actor by the step's rule with policy_delay > 1)."""
+        return update(state, batch, "always" if d == 1 else "cond")
+
+    def scan_updates(state: AgentState, batches: Transition, unroll: int = 1) -> tuple[AgentState, Metrics]:
+        """`lax.scan(update_fn, state, batches)` over the batches' leading axis k, the metrics stacked (k, ...).
+        With policy_delay d > 1 and k a multiple of d it runs k/d groups of d updates instead: d − 1 critic-only
+        updates, then one with the actor, and no `lax.cond`. That is update_fn's rule when `state.step` is a
+        multiple of d at the start, as in the trainers (each call takes the same k updates from step 0), and
+        under a `vmap` over lanes (where update_fn's cond becomes a select that runs both branches) the
+        critic-only updates still skip the actor's work; otherwise update_fn is scanned as it is."""
+        k = jax.tree.leaves(batches)[0].shape[0]
+        if d == 1 or k % d:
+            return jax.lax.scan(update_fn, state, batches, unroll=max(1, min(unroll, k)))
+        critic_only = functools.partial(update, actor_mode="never")
+        with_actor = functools.partial(update, actor_mode="always")
+
+        def group(state, group_batches):
+            head = jax.tree.map(lambda x: x[:-1], group_batches)
+            state, head_metrics = jax.lax.scan(critic_only, state, head, unroll=max(1, min(unroll, d - 1)))
+            state, last_metrics = with_actor(state, jax.tree.map(lambda x: x[-1], group_batches))
+            return state, jax.tree.map(lambda h, m: jnp.concatenate([h, m[None]]), head_metrics, last_metrics)
+
+        groups = jax.tree.map(lambda x: x.reshape((k // d, d) + x.shape[1:]), batches)
+        state, metrics = jax.lax.scan(group, state, groups, unroll=max(1, min(unroll, k // d)))
+        return state, jax.tree.map(lambda m: m.reshape((k,) + m.shape[2:]), metrics)
+
     def act(actor_params: Params, obs: jax.Array, key: jax.Array | None = None, deterministic: bool = False):
         """Action in [-1, 1] for obs of shape (obs_size,) or (batch, obs_size); deterministic = tanh(mean)."""
         mean, log_std = actor.apply(actor_params, obs)
@@ -258,6 +295,7 @@ def make_agent(
     return Agent(
         init=jax.jit(init),  # one compiled program instead of hundreds of eager initialiser ops
         update_fn=update_fn,
+        scan_updates=scan_updates,
         act=act,
         critic_loss=critic_loss,
         hparams=defaults,

@@ -369,7 +369,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         batches = buffer.sample(buffer_state, key, (k, batch_size))
         normalize = normalizer(stats)
         batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
-        agent_state, metrics = jax.lax.scan(agent.update_fn, agent_state, batches, unroll=min(cfg.scan_unroll, k))
+        agent_state, metrics = agent.scan_updates(agent_state, batches, unroll=cfg.scan_unroll)
         return agent_state, mean_metrics(metrics)
 
     def store(buffer_state, stats, key, packed):

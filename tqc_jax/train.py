@@ -260,7 +260,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         batches = buffer.sample(state.buffer, sample_key, (cfg.updates_per_iteration, cfg.batch_size))
         normalize = normalizer(state.obs_stats)
         batches = batches._replace(obs=normalize(batches.obs), next_obs=normalize(batches.next_obs))
-        agent_state, metrics = jax.lax.scan(agent.update_fn, state.agent, batches, unroll=cfg.scan_unroll)
+        agent_state, metrics = agent.scan_updates(state.agent, batches, unroll=cfg.scan_unroll)
         return agent_state, mean_metrics(metrics)
 
     def collect_steps(state: TrainState):
