@@ -34,3 +34,14 @@ for name, prefixes in SETTINGS.items():
         best = max(means[9:40]) if len(means) >= 10 else float("nan")
         print(f"| {name} | {seed} | {sum(s <= 2000 for s in steps)} / {sum(s <= 10000 for s in steps)} | {best:.0f} | "
               f"{first(means, 0)} / {first(means, 100)} / {first(means, 200)} | {len(rows)}, {steps[-1]:,} |")
+
+STEPS = 24_645  # the gamma 0.98 seed 0 run's last finished episode: every run compared over the same env steps
+print(f"\n| setting | best last-10 mean within the first {STEPS:,} env steps (episodes by then), seeds 0/1/2/3 |")
+print("|---|---|")
+for name, prefixes in SETTINGS.items():
+    cells = []
+    for prefix in prefixes:
+        rows = [r for r in csv.DictReader(open(glob.glob(R + prefix + "_episodes.csv")[0])) if int(r["env_steps"]) <= STEPS]
+        means = [float(r["return_mean_last_10"]) for r in rows]
+        cells.append(f"{max(means[9:]):.0f} ({len(rows)})")
+    print(f"| {name} | {' / '.join(cells)} |")
