@@ -682,11 +682,11 @@ def buffer_table(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def find(rows, section: str, env: str, config: str, batch: int | None = None, dtype: str | None = None,
-         policy_delay: int = 1, delay_scan: str = "grouped"):
+         policy_delay: int = 1):
     for r in rows:
         if (r["section"], r.get("env"), r.get("config")) == (section, env, config) and r.get("updates_per_s"):
             if (batch is None or r["batch"] == batch) and (dtype is None or r.get("dtype") == dtype) \
-                    and r.get("policy_delay", 1) == policy_delay and r.get("delay_scan", "grouped") == delay_scan:
+                    and r.get("policy_delay", 1) == policy_delay:
                 return r
     return None
 
