@@ -491,6 +491,48 @@ def test_policy_noise_replays_a_checkpoints_policy_as_evaluation_does_and_adds_t
         policy_noise.parse_numbers("1,-1", "scales")
 
 
+def test_render_of_a_gym_run_is_a_video_of_its_policys_episode(lanes_run, tmp_path):
+    """`evaluate render=true` on a gymnasium run: one episode of lane 1's deterministic policy, each frame from the
+    env's own rgb_array renderer (pygame for Pendulum). Reference: a fresh Pendulum-v1 reset with the same seed,
+    stepped with `load_policy`'s actions mapped onto [-2, 2]."""
+    import json
+    import shutil
+
+    from PIL import Image
+
+    from tqc_jax import load_policy
+    from tqc_jax.evaluate import evaluate
+
+    run_dir = tmp_path / "lanes"
+    shutil.copytree(lanes_run[0], run_dir)  # the fixture's run stays as it was for the other tests
+    result = evaluate(run_dir, episodes=1, render=True, seed=5, lane=1)
+    policy = load_policy(run_dir, lane=1)
+    env = gym.make("Pendulum-v1", render_mode="rgb_array")
+    obs, _ = env.reset(seed=5)
+    ref_return, ref_frames = 0.0, [env.render()]
+    for _ in range(200):
+        obs, reward, terminated, truncated, _ = env.step(2.0 * np.asarray(policy(obs[None].astype(np.float32)))[0])
+        ref_return += float(reward)
+        ref_frames.append(env.render())
+        if terminated or truncated:
+            break
+    env.close()
+    render = result["render"]
+    assert render["steps"] == 200 and render["episode_return"] == pytest.approx(ref_return, rel=1e-4)
+    assert json.loads((run_dir / "evaluation_lane1.json").read_text())["render"] == render
+    video = Image.open(render["video"])  # no ffmpeg here: a GIF, frames scaled to 320 wide
+    frames, ms = [], 0  # Pillow merges equal consecutive frames into one, adding up their durations;
+    # Pendulum's 30 fps is 30 ms a frame at the GIF's 10-ms resolution
+    for i in range(video.n_frames):
+        video.seek(i)
+        frames.append(np.asarray(video.convert("RGB")))
+        ms += video.info["duration"]
+    assert len(ref_frames) == 201 and ms == 201 * 30 and frames[0].shape == (320, 320, 3)
+    first = np.asarray(Image.fromarray(ref_frames[0]).resize((320, 320)), np.float64)
+    assert np.abs(frames[0] - first).mean() < 8  # the reference's first frame, up to the GIF's palette
+    assert any(np.abs(f - frames[0]).mean() > 1 for f in frames[1:])  # and the pendulum moves
+
+
 def test_num_seeds_is_validated_and_host_only(tmp_path):
     from tqc_jax.host_loop import HostConfig
 

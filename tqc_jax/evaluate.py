@@ -1,12 +1,16 @@
 """`python -m tqc_jax.evaluate run_dir=RUN episodes=10 render=true`: evaluate a run's newest policy.
 
 Prints mean, std, min and max episode return and length of the deterministic policy over
-`episodes` episodes, writes RUN/evaluation.json, and with render=true a browser-viewable Brax HTML
-viewer of one episode (RUN/render.html) for Brax environments, and a video of it rendered with
-MuJoCo's renderer where an OpenGL backend is available (RUN/render.mp4 when imageio with ffmpeg is
-installed, else an animated RUN/render.gif written with Pillow). On a machine without a display the
-renderer uses EGL: this module sets MUJOCO_GL=egl unless MUJOCO_GL is set (MuJoCo reads it once, when
-it is first imported; set it yourself if you import MuJoCo or Brax before this module).
+`episodes` episodes, writes RUN/evaluation.json, and with render=true one episode of the policy:
+  - Brax environments: a browser-viewable Brax HTML viewer (RUN/render.html), and a video rendered
+    with MuJoCo's renderer where an OpenGL backend is available;
+  - gymnasium environments (BipedalWalker, the MuJoCo v5 tasks, `env=gym env.id=...`): a video from
+    the env's own `render_mode="rgb_array"` (pygame for Box2D and classic control, MuJoCo's renderer
+    for the v5 tasks), where that renderer is available.
+The video is RUN/render.mp4 when imageio with ffmpeg is installed, else an animated RUN/render.gif
+written with Pillow. On a machine without a display MuJoCo renders with EGL: this module sets
+MUJOCO_GL=egl unless MUJOCO_GL is set (MuJoCo reads it once, when it is first imported; set it yourself
+if you import MuJoCo or Brax before this module).
 """
 
 from __future__ import annotations
@@ -18,10 +22,12 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 import json
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 import envs
 
@@ -55,8 +61,7 @@ def _render(run_dir: Path, cfg: dict, trainer, state, seed: int) -> str | None:
     from envs import gym_envs
 
     if gym_envs.is_gym(env_cfg["name"]):
-        print(f"render: env={env_cfg['name']} is a gymnasium env; no Brax viewer or video", flush=True)
-        return None
+        return _render_gym(run_dir, env_cfg, trainer, state, seed)
     from tqc_jax.run import env_options
 
     env = envs.make_single(env_cfg["name"], env_cfg.get("backend"), **env_options(env_cfg))  # e.g. playground's task
@@ -90,20 +95,82 @@ def _write_video(env, states: list, run_dir: Path, height: int = 240, width: int
     except Exception as err:  # no OpenGL backend (no EGL/OSMesa, no display): the HTML viewer still stands
         print(f"render: no video, MuJoCo's renderer is unavailable here ({type(err).__name__}: {err})", flush=True)
         return None
-    fps = 1.0 / float(env.dt)
+    return _save_frames(frames, 1.0 / float(env.dt), run_dir)
+
+
+def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int) -> dict | None:
+    """One deterministic episode of a gymnasium run's env (one copy, reset with `seed`), each frame drawn by the
+    env's own rgb_array renderer and written as it comes (a Hardcore episode is up to 2,000 frames of 600x400);
+    None, with the reason printed, where the env cannot render here (no pygame, no OpenGL backend)."""
+    from envs import gym_envs
+
+    options = {k: v for k, v in env_cfg.items() if k not in ("name", "vectorization")}
+    try:
+        env = gym_envs.make_gym(env_cfg["name"], 1, vectorization="sync", render_mode="rgb_array", **options)
+    except Exception as err:  # e.g. an env without an rgb_array render mode
+        print(f"render: no video, env={env_cfg['name']} cannot be made to render ({type(err).__name__}: {err})",
+              flush=True)
+        return None
+    single = env.env.envs[0]
+    policy = jax.jit(lambda obs: trainer.policy(state.agent.actor_params, state.obs_stats, obs))
+    episode = {"steps": 0, "return": 0.0}
+
+    def frames():
+        obs = env.reset(seed)
+        yield single.render()
+        while True:
+            out = env.step(np.asarray(policy(obs)))
+            episode["steps"] += 1
+            episode["return"] += float(out["reward"][0])
+            yield single.render()
+            if out["terminated"][0] or out["truncated"][0]:
+                return
+            obs = out["next_obs"]
+
+    try:
+        fps = float(single.metadata.get("render_fps") or 30)
+        video = _save_frames(frames(), fps, run_dir)
+    except Exception as err:  # pygame missing (gymnasium's DependencyNotInstalled), no OpenGL backend, ...
+        print(f"render: no video, env={env_cfg['name']}'s renderer is unavailable here ({type(err).__name__}: {err})",
+              flush=True)
+        return None
+    finally:
+        env.close()
+    return dict(video=video, steps=episode["steps"], episode_return=episode["return"])
+
+
+def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_max_width: int = 320) -> str:
+    """RUN/render.mp4 through imageio's ffmpeg writer, frames streamed; where that writer is missing, an animated
+    RUN/render.gif with Pillow (frames scaled down to at most `gif_max_width` wide and paletted as they come,
+    since a GIF is built in memory)."""
+    frames = iter(frames)
+    first = np.asarray(next(frames))
     try:
         import imageio.v2 as imageio
 
         path = run_dir / "render.mp4"
-        imageio.mimwrite(path, frames, fps=fps)
-        return str(path)
+        writer = imageio.get_writer(path, fps=fps)
     except Exception:  # imageio or its ffmpeg plugin missing: an animated GIF needs only Pillow
-        from PIL import Image
-
-        path = run_dir / "render.gif"
-        images = [Image.fromarray(frame) for frame in frames]
-        images[0].save(path, save_all=True, append_images=images[1:], duration=max(int(1000 / fps), 20), loop=0)
+        writer = None
+    if writer is not None:
+        with writer:
+            writer.append_data(first)
+            for frame in frames:
+                writer.append_data(np.asarray(frame))
         return str(path)
+    from PIL import Image
+
+    def small(frame) -> Image.Image:
+        image = Image.fromarray(np.asarray(frame))
+        if image.width > gif_max_width:
+            image = image.resize((gif_max_width, round(image.height * gif_max_width / image.width)))
+        return image.convert("P", palette=Image.Palette.ADAPTIVE)  # a third of RGB's memory; GIF is paletted anyway
+
+    path = run_dir / "render.gif"
+    images = [small(first)] + [small(frame) for frame in frames]
+    ms = 10 * max(round(100 / fps), 2)  # a GIF's frame times are in 10-ms steps
+    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
+    return str(path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -127,9 +194,12 @@ def main(argv: list[str] | None = None) -> None:
           f"[{result['eval_return_min']:.1f}, {result['eval_return_max']:.1f}], "
           f"length {result['eval_length_mean']:.0f} ± {result['eval_length_std']:.0f} "
           f"[{result['eval_length_min']:.0f}, {result['eval_length_max']:.0f}]")
+    render = result.get("render") or {}
     for kind in ("html", "video"):
-        if (result.get("render") or {}).get(kind):
-            print(f"{kind}: {result['render'][kind]}")
+        if render.get(kind):
+            print(f"{kind}: {render[kind]}")
+    if "episode_return" in render:
+        print(f"rendered episode: {render['steps']} steps, return {render['episode_return']:.1f}")
 
 
 if __name__ == "__main__":
