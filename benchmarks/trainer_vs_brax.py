@@ -236,9 +236,14 @@ def _preset_settings(preset: str) -> tuple[dict[str, Any], dict[str, Any]]:
 DEFAULT_RESET = "pool"
 
 
-def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET) -> tuple:
+def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: str | None = None) -> tuple:
     """(task, preset, backend, seed, train kwargs, algo kwargs, TrainConfig, env, trainer) of a run spec:
-    the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length."""
+    the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length; `eval_device`
+    "cpu": evaluation on the host's CPU beside training (`tqc_jax.train.BackgroundEvaluator`, eval_device=cpu)."""
+    import contextlib
+
+    import jax
+
     import envs
     from tqc_jax.config import TQCConfig
     from tqc_jax.tqc import make_tqc
@@ -256,15 +261,19 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET) -> tuple:
         episode_length, eval_envs = 50, 4
     cfg = TrainConfig(**train_kw)
     env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend, reset=reset)
-    eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
+    device = jax.devices(eval_device)[0] if eval_device else None
+    with jax.default_device(device) if device is not None else contextlib.nullcontext():
+        eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like
-    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False)
+    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False,
+                           eval_device=device)
     return task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer
 
 
 def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
-               concurrent_compile: bool = True, reset: str = DEFAULT_RESET, background_eval: bool = True) -> dict:
+               concurrent_compile: bool = True, reset: str = DEFAULT_RESET, background_eval: bool = True,
+               eval_device: str | None = None) -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -281,7 +290,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
     t_import = time.perf_counter() - t0
 
-    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset)
+    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset, eval_device)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
@@ -303,7 +312,12 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         iteration = trainer.iteration.lower(state).compile()
         compile_s = time.perf_counter() - tc
         tc = time.perf_counter()
-        evaluate = trainer.evaluate.lower(state.agent, state.obs_stats, eval_key).compile()
+        lowered = trainer.evaluate.lower(state.agent, state.obs_stats, eval_key)
+        if eval_device:
+            trainer.evaluate.set_compiled(lowered.compile())
+            evaluate = trainer.evaluate
+        else:
+            evaluate = lowered.compile()
         eval_compile_s = time.perf_counter() - tc
     memory = dict(jax.devices()[0].memory_stats() or {})
     example = (np.zeros(env.observation_size), np.zeros(env.action_size), np.zeros(()), np.zeros(()),
@@ -319,13 +333,45 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     if quick:  # CPU compile times dwarf a smoke-test budget: count it from here
         budget += next_eval
     steps = 0
+    background = hasattr(evaluate, "submit")  # eval_device: evaluations run beside training, one at a time
+    running = None  # (future, wall_s at the snapshot, env steps) of the background evaluation under way
+
+    def take(result: dict, snapshot_s: float, at_steps: int) -> None:
+        """A curve point: `wall_s` when the evaluated parameters were the training state's (in line, the time
+        after the evaluation, as Brax's), `result_s` when the evaluation's result was known."""
+        now_s = time.perf_counter() - t0
+        curve.append(dict(wall_s=snapshot_s, result_s=now_s, env_steps=at_steps,
+                          eval_return=float(result["eval_return_mean"]),
+                          eval_return_std=float(result["eval_return_std"]),
+                          eval_length=float(result["eval_length_mean"])))
+        print(f"[{spec}] {snapshot_s:7.1f}s steps {at_steps:>10,} return {curve[-1]['eval_return']:9.1f}"
+              f" ± {curve[-1]['eval_return_std']:.0f}" + (f" (known at {now_s:.1f}s)" if background else ""),
+              flush=True)
+
     while True:
         now = time.perf_counter() - t0
         if eval_ready_s is None and ready(evaluate):
             eval_ready_s = now
+        if background:  # the evaluation's own clock is its thread's; the loop only submits and collects
+            if running is not None and (running[0].done() or now >= budget):
+                te = time.perf_counter()
+                result = running[0].result()  # at the budget's end, the one under way is waited for
+                eval_time += time.perf_counter() - te
+                take(result, running[1], running[2])
+                running = None
+            if running is None and (now >= next_eval or now >= budget):
+                te = time.perf_counter()
+                future = evaluate.submit(state.agent, state.obs_stats, jax.random.fold_in(eval_key, steps))
+                eval_time += time.perf_counter() - te  # the copy to the CPU: what the loop pays
+                running = (future, time.perf_counter() - t0, steps)
+                next_eval = time.perf_counter() - t0 + eval_every_s
+            if now >= budget:
+                if running is not None:
+                    take(running[0].result(), running[1], running[2])
+                break
         # an evaluation due while evaluate still compiles in the background waits for it, training on
         # (only the budget's last one waits for the compile)
-        if (now >= next_eval and eval_ready_s is not None) or now >= budget:
+        elif (now >= next_eval and eval_ready_s is not None) or now >= budget:
             te = time.perf_counter()
             result = jax.device_get(evaluate(state.agent, state.obs_stats, jax.random.fold_in(eval_key, steps)))
             eval_time += time.perf_counter() - te
@@ -376,6 +422,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
         compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
+        eval_device=eval_device,  # None: in line on the training device (every file before session 23)
         background_eval_compile=background_eval and concurrent_compile, eval_ready_s=eval_ready_s,  # earlier: waited
         compile_timings=compile_timings,  # filled in by the background thread too (evaluate's, when it ends)
         cache_entries_at_start=cache_entries, compile_s=compile_s,
@@ -461,6 +508,7 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--sequential-compile", action="store_true")
     p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"])
     p.add_argument("--wait-for-eval-compile", action="store_true")
+    p.add_argument("--eval-device", default=None, choices=["cpu"])
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
@@ -468,7 +516,7 @@ def _child_main(argv: list[str]) -> None:
         elif a.kind == "ours":
             result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache,
                                 concurrent_compile=not a.sequential_compile, reset=a.reset,
-                                background_eval=not a.wait_for_eval_compile)
+                                background_eval=not a.wait_for_eval_compile, eval_device=a.eval_device)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -484,10 +532,12 @@ def _child_main(argv: list[str]) -> None:
     (a.out / f"{name}.json").write_text(json.dumps(result, indent=1))
 
 
-def _first_time(curve: list[dict], threshold: float) -> float | None:
+def _first_time(curve: list[dict], threshold: float, key: str = "wall_s") -> float | None:
+    """`key` of the first curve point at or above `threshold` (`result_s`: when a background evaluation's
+    result was known; in line, that is `wall_s`)."""
     for point in curve:
         if point["eval_return"] >= threshold:
-            return point["wall_s"]
+            return point.get(key, point["wall_s"])
     return None
 
 
@@ -521,13 +571,16 @@ def summary(results: list[dict]) -> str:
             return fmt.format(x) if isinstance(x, (int, float)) and x == x else "–"
 
         lines.append("| " + " | ".join([
-            r.get("file", r["name"]) + (f" ({r.get('reset', 'fresh')} reset)" if r.get("impl") == "tqc_jax" else ""), r["task"],
+            r.get("file", r["name"]) + (f" ({r.get('reset', 'fresh')} reset)" if r.get("impl") == "tqc_jax" else "")
+            + (f" ({r['eval_device']} eval)" if r.get("eval_device") else ""), r["task"],
             f(last.get("env_steps")), f(last.get("wall_s"), "{:.0f}"),
             f(curve[0]["wall_s"] if curve else None, "{:.1f}"), f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
             f(r.get("env_share"), "{:.0%}"), f(_best_by(curve, 60)), f(_best_by(curve, 120)), f(best),
             f(hit, "{:.0f}"),
-            (f"{f(_first_time(curve, GOALS[r['task']][0]), '{:.1f}')} (goal {GOALS[r['task']][0]:,} by "
-             f"{GOALS[r['task']][1]} s)") if r["task"] in GOALS else "–",
+            (f"{f(_first_time(curve, GOALS[r['task']][0]), '{:.1f}')}"
+             + (f", known {f(_first_time(curve, GOALS[r['task']][0], 'result_s'), '{:.1f}')}"
+                if r.get("eval_device") else "")
+             + f" (goal {GOALS[r['task']][0]:,} by {GOALS[r['task']][1]} s)") if r["task"] in GOALS else "–",
         ]) + " |")
     probes = [r for r in results if r.get("impl") == "probe"]
     if probes:
@@ -598,6 +651,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--wait-for-eval-compile", action="store_true",
                    help="ours: start training only once evaluate is compiled too (before this option existed, "
                         "always); by default training starts when init and the iteration are, as in tqc_jax.run")
+    p.add_argument("--eval-device", default=None, choices=["cpu"],
+                   help="ours: evaluate on the host's CPU in a thread beside training (eval_device=cpu); a curve "
+                        "point's wall_s is then when its parameters were trained, result_s when its return was known")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -614,6 +670,7 @@ def main(argv: list[str]) -> None:
         cache += ["--sequential-compile"] if a.sequential_compile else []
         cache += ["--reset", a.reset]
         cache += ["--wait-for-eval-compile"] if a.wait_for_eval_compile else []
+        cache += ["--eval-device", a.eval_device] if a.eval_device else []
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -625,6 +626,77 @@ def test_metrics_log_waits_for_the_compile_rather_than_queue_without_bound(tmp_p
     log.add({"env_steps": 3}, args)  # the third waiting evaluation: waits for the program, then writes all
     assert not log.pending
     assert [r["eval_return_mean"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["2.0"] * 3
+
+
+def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_training(tmp_path):
+    """eval_device=cpu: each evaluation runs in the BackgroundEvaluator's thread; the rows are those of the
+    in-line run (same policy, key and episodes), plus the seconds each evaluation took there."""
+    base = ["total_env_steps=1536", "progress=false", "compilation_cache=null"]
+    inline = run(tiny_cfg(tmp_path / "inline", *base))
+    background = run(tiny_cfg(tmp_path / "bg", *base, "eval_device=cpu"))
+    ref = list(csv.DictReader((inline / "metrics.csv").open()))
+    rows = list(csv.DictReader((background / "metrics.csv").open()))
+    assert [r["env_steps"] for r in rows] == [r["env_steps"] for r in ref] == ["512", "1024", "1536"]
+    for r, e in zip(rows, ref):
+        for k in ("eval_return_mean", "eval_return_min", "eval_length_mean", "critic_loss"):
+            assert float(r[k]) == pytest.approx(float(e[k]), rel=1e-5), k
+        assert float(r["eval_s"]) > 0 and "eval_s" not in e
+    with pytest.raises(ValueError, match=r"eval_device='gpu' is invalid: must be null .* or cpu"):
+        run(tiny_cfg(tmp_path / "bad", *base, "eval_device=gpu"))
+    with pytest.raises(ValueError, match=r"eval_device='cpu' does not apply to gymnasium"):
+        from hydra import compose, initialize_config_dir
+
+        with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+            run(compose("config", overrides=["env=gym", "env.id=Pendulum-v1", "eval_device=cpu",
+                                             f"run_dir={tmp_path / 'gym'}"]))
+
+
+def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_order(tmp_path):
+    """A BackgroundEvaluator evaluates a copy taken at submit (the caller donates its arrays right after), in
+    its own thread: rows after a running evaluation wait for it, the loop does not, and the rows come out in
+    step order once it is back. On the way out a run does not wait for one still running."""
+    import threading
+
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import BackgroundEvaluator
+
+    gate = threading.Event()
+
+    def held(x):  # the evaluation's program waits here until the test lets it go
+        gate.wait(30)
+        return x
+
+    def evaluate_actor(w, stats, key):
+        total = jax.pure_callback(held, jax.ShapeDtypeStruct((), jnp.float32), w.sum() + stats)
+        return {"eval_return_mean": total, "eval_length_mean": jax.random.uniform(key)}
+
+    evaluator = BackgroundEvaluator(evaluate_actor, jax.devices("cpu")[0])
+    log = _MetricsLog(tmp_path / "metrics.csv", None, evaluator)
+    donate = jax.jit(lambda a: a + 1.0, donate_argnums=0)  # as the iteration donates the state
+    w, key = jnp.zeros(3), jax.random.key(7)
+    log.add({"env_steps": 0}, (SimpleAgent(w), jnp.float32(0), key))
+    w = donate(w)  # the submitted copy must survive this
+    for step in (1, 2):
+        log.add({"env_steps": step})  # the loop goes on: rows queue behind the running evaluation
+        w = donate(w)
+    assert not (tmp_path / "metrics.csv").exists() and len(log.pending) == 3
+    log.add({"env_steps": 3}, (SimpleAgent(w), jnp.float32(3), key))  # w = 3 at step 3
+    gate.set()
+    log.add({"env_steps": 4}, None, wait=True)  # the last row waits for every evaluation
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [0, 1, 2, 3, 4]
+    assert [r["eval_return_mean"] for r in rows] == ["0.0", "", "", "12.0", ""]
+    assert float(rows[0]["eval_length_mean"]) == pytest.approx(float(jax.random.uniform(key)))
+    gate.clear()
+    out = _MetricsLog(tmp_path / "out.csv", None, evaluator)
+    out.add({"env_steps": 5}, (SimpleAgent(w), jnp.float32(0), key))
+    out.close()  # an interrupt: the training row is kept without the evaluation still running
+    assert list(csv.DictReader((tmp_path / "out.csv").open())) == [{"env_steps": "5"}]
+    gate.set()
+
+
+class SimpleAgent(NamedTuple):
+    actor_params: jax.Array
 
 
 def test_source_hash_names_the_code_by_content(tmp_path):

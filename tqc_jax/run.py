@@ -7,13 +7,15 @@ checkpoints of the whole training state (checkpoints/step_N) and the final polic
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import logging
 import dataclasses
+import logging
 import math
 import os
 import sys
 import time
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -28,7 +30,7 @@ from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
 from tqc_jax.tqc import make_tqc
-from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer, ready
+from tqc_jax.train import BackgroundEvaluator, TrainConfig, compile_concurrently, make_trainer, ready
 
 _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
 
@@ -64,10 +66,25 @@ def build(cfg: Any, train_env: bool = True):
                   action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
-    eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)
+    eval_device = _eval_device(cfg.get("eval_device"))
+    with jax.default_device(eval_device) if eval_device is not None else contextlib.nullcontext():
+        eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)  # its arrays where it runs
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
-    trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"])
+    trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
+                           eval_device=eval_device)
     return trainer, train_cfg, env
+
+
+EVAL_DEVICES = (None, "cpu")
+
+
+def _eval_device(name: Any) -> jax.Device | None:
+    """`eval_device`: null evaluates on the training device, in line; `cpu` on the host's CPU, in a thread
+    beside training (`train.BackgroundEvaluator`)."""
+    if name not in EVAL_DEVICES:
+        raise ValueError(f"eval_device={name!r} is invalid: must be null (the training device, in line) or cpu "
+                         "(the host's CPU, in a background thread beside training)")
+    return None if name is None else jax.devices(name)[0]
 
 
 def env_options(env_cfg: dict) -> dict:
@@ -90,6 +107,9 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = Tru
     """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
     Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
     _refuse_other_loops_keys(cfg, TrainConfig, HostConfig, "gymnasium (host) environments")
+    if cfg.get("eval_device") is not None:
+        raise ValueError(f"eval_device={cfg['eval_device']!r} does not apply to gymnasium (host) environments: "
+                         "their evaluation steps host simulators already; leave it null")
     host_fields = {f.name for f in dataclasses.fields(HostConfig)}
     host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     env_cfg = dict(cfg["env"])
@@ -347,43 +367,63 @@ class _MetricsLog:
     starts training as soon as the iteration is compiled). Such an evaluation waits in a queue with a copy
     of the agent it is for, and the rows from it on are written, evaluations included, once the program is
     ready: the files are the same as if training had waited for the compile, and only the writing is later.
-    More than `max_pending` waiting evaluations, or `wait=True` (the last row), wait for the compile.
+    With a `BackgroundEvaluator` (eval_device=cpu) every evaluation is submitted at once and runs beside
+    training; a row is written once its evaluation (and every earlier row's) has come back.
+    More than `max_pending` waiting evaluations, or `wait=True` (the last row), wait for them.
     """
 
     def __init__(self, csv_path: Path, writer: Any, evaluate: Callable, max_pending: int = 8):
         self.csv_path, self.writer, self.evaluate, self.max_pending = csv_path, writer, evaluate, max_pending
-        self.pending: list[tuple[dict, Any]] = []
+        self.background = isinstance(evaluate, BackgroundEvaluator)
+        self.pending: list[tuple[dict, Any]] = []  # (row, None | (agent, stats, key) to evaluate | Future)
         self.last_eval = float("nan")
 
     def add(self, row: dict, evaluation: tuple | None = None, wait: bool = False) -> None:
         """Log `row`; `evaluation` = the (agent, obs_stats, key) to evaluate into it."""
-        if evaluation is not None and not (ready(self.evaluate) and not self.pending):
+        if evaluation is not None and self.background:
+            evaluation = self.evaluate.submit(*evaluation)  # copies what it needs before the next donation
+        elif evaluation is not None and not (ready(self.evaluate) and not self.pending):
             # copied: the next iteration donates the state these arrays belong to
             evaluation = jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, evaluation)
         self.pending.append((row, evaluation))
         waiting = sum(e is not None for _, e in self.pending)
         self.flush(wait=wait or waiting > self.max_pending)
 
-    def flush(self, wait: bool = False, evaluate: bool = True) -> None:
-        """Write the queued rows once `evaluate` is ready (at once, waiting for it, with `wait`).
-        `evaluate=False` writes them now without the evaluations still to run (a run on its way out)."""
-        if not self.pending or (evaluate and not (wait or ready(self.evaluate))):
-            return
-        for row, evaluation in self.pending:
-            if evaluation is not None and evaluate:
+    def _done(self, evaluation: Any) -> bool:
+        if isinstance(evaluation, Future):
+            return evaluation.done()
+        return evaluation is None or ready(self.evaluate)
+
+    def flush(self, wait: bool = False, final: bool = False) -> None:
+        """Write the queued rows whose evaluations are done (or can run at once), in order, up to the first
+        still running or waiting for its program; all of them, waiting, with `wait`. `final` (a run on its way
+        out) writes them all now, each with its evaluation only where that needs no wait."""
+        while self.pending:
+            row, evaluation = self.pending[0]
+            done = self._done(evaluation)
+            if not (done or wait or final):
+                return
+            if isinstance(evaluation, Future):
+                if done or wait:
+                    row.update(evaluation.result())
+                    self.last_eval = row["eval_return_mean"]
+                else:
+                    evaluation.cancel()  # a queued one does not run; a running one ends in its thread
+            elif evaluation is not None and (done or wait):
                 row.update(_scalars(self.evaluate(*evaluation)))
                 self.last_eval = row["eval_return_mean"]
+            self.pending.pop(0)
             _append_csv(self.csv_path, row)
             if self.writer is not None:
                 for k, v in row.items():
                     if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
                         self.writer.add_scalar(k, v, row["env_steps"])
                 self.writer.flush()
-        self.pending = []
 
     def close(self) -> None:
-        """Write what is queued, evaluated if the program is ready (not waiting for it), and close TensorBoard."""
-        self.flush(evaluate=ready(self.evaluate))
+        """Write what is queued, evaluated where that needs no wait (a program still compiling or an evaluation
+        still running is not waited for), and close TensorBoard."""
+        self.flush(final=True)
         if self.writer is not None:
             self.writer.close()
             self.writer = None

@@ -186,9 +186,11 @@ class Trainer(NamedTuple):
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
-                 eval_early_exit: bool = True) -> Trainer:
+                 eval_early_exit: bool = True, eval_device: jax.Device | None = None) -> Trainer:
     """`env`, `eval_env`: from `envs.make(...)` (batched, auto-reset); `agent`: `make_tqc` / `make_sac`.
-    `eval_early_exit=False` always steps evaluation `eval_episode_length` times, as Brax's evaluator does."""
+    `eval_early_exit=False` always steps evaluation `eval_episode_length` times, as Brax's evaluator does.
+    `eval_device` (e.g. `jax.devices("cpu")[0]`): evaluation runs there, in a thread of its own beside training
+    (`BackgroundEvaluator`); build `eval_env` under `jax.default_device(eval_device)` so its arrays live there."""
     if getattr(env, "num_envs", cfg.num_envs) != cfg.num_envs:
         raise ValueError(f"num_envs={cfg.num_envs} does not match the environment's {env.num_envs}")
     obs_size, action_size = env.observation_size, env.action_size
@@ -310,6 +312,9 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
     stepper = eval_env.without_autoreset() if hasattr(type(eval_env), "without_autoreset") else eval_env
 
     def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
+        return evaluate_actor(agent_state.actor_params, stats, key)
+
+    def evaluate_actor(actor_params: Any, stats: RunningStats, key: jax.Array) -> dict:
         """Deterministic policy on `eval_env` for one episode per eval env: return and length stats.
         With `eval_early_exit`, stepping stops once every eval env has ended its first episode (early
         policies that fall at once cost a few steps, not `eval_episode_length`); the stop is checked
@@ -322,7 +327,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         def step(carry, _):
             t, env_state, ret, length, alive = carry
             alive = alive * (t < eval_episode_length)  # a last chunk's steps past the limit count for nothing
-            action = policy(agent_state.actor_params, stats, env_state.obs)
+            action = policy(actor_params, stats, env_state.obs)
             env_state = stepper.step(env_state, action)
             ret = ret + jnp.where(alive > 0, env_state.reward, 0.0)  # later episodes of the env count for nothing
             length = length + alive
@@ -357,7 +362,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         init=jax.jit(init),
         iteration=SplitIteration(jax.jit(collect_steps, donate_argnums=0), jax.jit(learn_part, donate_argnums=0))
         if cfg.split_iteration else jax.jit(iteration, donate_argnums=0),
-        evaluate=jax.jit(evaluate),
+        evaluate=jax.jit(evaluate) if eval_device is None else BackgroundEvaluator(evaluate_actor, eval_device),
         policy=policy,
         collect=jax.jit(collect_only, donate_argnums=0),
     )
@@ -433,9 +438,60 @@ class _Compiled:
 
 
 def ready(program: Callable) -> bool:
-    """Whether calling `program` would run at once: False only for a `_Compiled` still compiling in the
-    background; a plain `jax.jit` function (which compiles at its first call) counts as ready."""
-    return program.ready() if isinstance(program, _Compiled) else True
+    """Whether calling `program` would run at once: False only for a `_Compiled` (or a `BackgroundEvaluator`)
+    still compiling in the background; a plain `jax.jit` function (compiled at its first call) counts as ready."""
+    return program.ready() if isinstance(program, (_Compiled, BackgroundEvaluator)) else True
+
+
+class BackgroundEvaluator:
+    """The trainer's `evaluate` on another device (the host's CPU), in a thread of its own beside training.
+
+    On a GPU an evaluation is `eval_episode_length` sequential env steps, each a chain of small kernels: latency,
+    not work, and the training iterations queue behind it on the one device (128 eval envs every 5 s took 20% of
+    a 63-s ant run, BENCHMARKS.md). Here the policy's parameters, the normaliser and the key are copied to
+    `device` at the evaluation point (a few hundred kB; the caller's arrays may be donated right after) and the
+    episodes run there while the accelerator trains on. Evaluations run one at a time, in the order submitted.
+
+    `submit(agent_state, stats, key)` returns a Future of the metrics (floats, plus `eval_s`: the seconds the
+    evaluation itself took there); calling the object evaluates and waits. Its program is compiled for `device`
+    at its first use, or ahead of time: `lower` takes the same abstract arguments as the jitted `evaluate`, and
+    `compile_concurrently` hands the compile back through `set_compiled`.
+    """
+
+    def __init__(self, evaluate_actor: Callable, device: jax.Device):
+        self.device = device
+        self.jitted = jax.jit(evaluate_actor)
+        self.program = _Compiled(self.jitted, None)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="evaluate")
+
+    def _on_device(self, tree: Any) -> Any:
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(
+            self.device)), tree)
+
+    def lower(self, agent_state: AgentState, stats: RunningStats, key: jax.Array) -> Any:
+        return self.jitted.lower(*self._on_device((agent_state.actor_params, stats, key)))
+
+    def set_compiled(self, compiled: Any) -> None:
+        """`compiled`: the program `lower(...).compile()` gives, or a Future of it."""
+        self.program = _Compiled(self.jitted, compiled)
+
+    def ready(self) -> bool:
+        return self.program.ready()
+
+    def submit(self, agent_state: AgentState, stats: RunningStats, key: jax.Array) -> Future:
+        # copied (never aliased, even where `device` is the training device) and complete before the caller's
+        # next donated iteration may reuse these buffers
+        args = jax.block_until_ready(jax.device_put((agent_state.actor_params, stats, key), self.device,
+                                                    may_alias=False))
+        return self._pool.submit(self._run, args)
+
+    def _run(self, args: tuple) -> dict[str, float]:
+        t = time.perf_counter()
+        out = {k: float(v) for k, v in jax.device_get(self.program(*args)).items()}
+        return dict(out, eval_s=time.perf_counter() - t)
+
+    def __call__(self, agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict[str, float]:
+        return self.submit(agent_state, stats, key).result()
 
 
 def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bool = True,
@@ -487,6 +543,8 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
         state = lowered_init.out_info
         futures["iteration"] = pool.submit(compile_, "iteration", lower("iteration", state))
         lowered_eval = lower("evaluate", state.agent, state.obs_stats, eval_key)  # while those two compile
+        # a BackgroundEvaluator compiles for its own device and stays itself: it is handed the compile
+        background = trainer.evaluate if isinstance(trainer.evaluate, BackgroundEvaluator) else None
         if wait_for_evaluate:
             futures["evaluate"] = pool.submit(compile_, "evaluate", lowered_eval)
         else:
@@ -495,6 +553,9 @@ def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bo
                 return compile_("evaluate", lowered_eval)
 
             futures["evaluate"] = pool.submit(after_iteration)
+        if background is not None:
+            background.set_compiled(futures.pop("evaluate") if not wait_for_evaluate
+                                    else futures.pop("evaluate").result())
         compiled = {name: _Compiled(getattr(trainer, name),
                                     f if name == "evaluate" and not wait_for_evaluate else f.result())
                     for name, f in futures.items()}
