@@ -247,7 +247,7 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
     import envs
     from tqc_jax.config import TQCConfig
     from tqc_jax.tqc import make_tqc
-    from tqc_jax.train import TrainConfig, make_trainer
+    from tqc_jax.train import TrainConfig, auto_eval_shards, make_trainer
 
     task, preset_name, backend, seed = _parse_spec(spec)
     preset_train, preset_algo = _preset_settings(preset_name)
@@ -262,12 +262,13 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
     cfg = TrainConfig(**train_kw)
     env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend, reset=reset)
     device = jax.devices(eval_device)[0] if eval_device else None
+    shards = auto_eval_shards(eval_envs, os.cpu_count() or 1) if device is not None else 1  # eval_shards=auto
     with jax.default_device(device) if device is not None else contextlib.nullcontext():
-        eval_env = envs.make(task, eval_envs, episode_length=episode_length, backend=backend)
+        eval_env = envs.make(task, eval_envs // shards, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like
     trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=episode_length, eval_early_exit=False,
-                           eval_device=device)
+                           eval_device=device, eval_shards=shards)
     return task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer
 
 
@@ -340,7 +341,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         """A curve point: `wall_s` when the evaluated parameters were the training state's (in line, the time
         after the evaluation, as Brax's), `result_s` when the evaluation's result was known."""
         now_s = time.perf_counter() - t0
-        curve.append(dict(wall_s=snapshot_s, result_s=now_s, env_steps=at_steps,
+        curve.append(dict(wall_s=snapshot_s, result_s=now_s, env_steps=at_steps, eval_s=result.get("eval_s"),
                           eval_return=float(result["eval_return_mean"]),
                           eval_return_std=float(result["eval_return_std"]),
                           eval_length=float(result["eval_length_mean"])))
@@ -423,6 +424,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         envs_and_trainer_s=t_envs, init_s=t_built - t_import - t_envs, compilation_cache=cache,
         compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
         eval_device=eval_device,  # None: in line on the training device (every file before session 23)
+        eval_shards=getattr(evaluate, "shards", 1), eval_threads=getattr(evaluate, "threads", 1),
         background_eval_compile=background_eval and concurrent_compile, eval_ready_s=eval_ready_s,  # earlier: waited
         compile_timings=compile_timings,  # filled in by the background thread too (evaluate's, when it ends)
         cache_entries_at_start=cache_entries, compile_s=compile_s,

@@ -11,6 +11,7 @@ resume: null             # a run directory: continue its latest checkpoint
 eval_every: 10000        # env steps
 eval_envs: 16
 eval_device: null         # on-device trainer: cpu evaluates on the host's CPU in a thread beside training (null: in line, on the training device)
+eval_shards: auto         # with eval_device=cpu: the eval envs in this many equal shards, one thread each (auto: up to half the cores, >= 8 envs a shard)
 checkpoint_every: 50000  # env steps; also at the end
 checkpoint_buffer: true  # false: checkpoints leave the replay buffer out (smaller; a resume then refills it)
 resume_refill_steps: null  # a resume without the buffer collects this many env steps before updating (null: as many as the buffer held, at most buffer_capacity)

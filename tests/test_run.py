@@ -651,6 +651,45 @@ def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_traini
                                              f"run_dir={tmp_path / 'gym'}"]))
 
 
+def test_sharded_cpu_evaluation_is_its_shards_evaluated_in_line_and_pooled(tmp_path):
+    """eval_shards=2 of eval_envs=4: two shards of 2 envs, shard i reset from fold_in(key, i). Reference: the in-line
+    evaluate of a 2-env eval env at those keys; with 2 envs a shard's min and max are its two returns, so NumPy pools
+    the 4 returns and lengths itself."""
+    from tqc_jax.run import build
+    from tqc_jax.train import auto_eval_shards
+
+    def trainer_of(*extra):
+        cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "r", "compilation_cache=null", *extra), resolve=True)
+        return build(cfg)[0]
+
+    sharded = trainer_of("eval_device=cpu", "eval_shards=2")
+    inline = trainer_of("eval_envs=2")
+    assert sharded.evaluate.shards == 2 and sharded.evaluate.threads == 2
+    state = inline.init(jax.random.key(0))
+    state = state._replace(obs_stats=state.obs_stats._replace(mean=state.obs_stats.mean + 0.3))  # used, not trivial
+    key = jax.random.key(5)
+    got = sharded.evaluate(state.agent, state.obs_stats, key)
+    parts = [jax.device_get(inline.evaluate(state.agent, state.obs_stats, jax.random.fold_in(key, i))) for i in (0, 1)]
+    for name in ("eval_return", "eval_length"):
+        values = np.array([float(p[f"{name}_{m}"]) for p in parts for m in ("min", "max")])
+        for p in parts:  # two envs: the mean and std are those of the min and the max
+            np.testing.assert_allclose([float(p[f"{name}_mean"]), float(p[f"{name}_std"])],
+                                       [values[:2].mean() if p is parts[0] else values[2:].mean(),
+                                        values[:2].std() if p is parts[0] else values[2:].std()], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose([got[f"{name}_{m}"] for m in ("mean", "std", "min", "max")],
+                                   [values.mean(), values.std(), values.min(), values.max()], rtol=1e-5, atol=1e-4)
+    assert got["eval_s"] > 0
+    for bad, message in (("eval_shards=3", r"eval_shards=3 is invalid: must be auto or a positive divisor of eval_envs=4"),
+                         ("eval_shards=0", r"eval_shards=0 is invalid"),):
+        with pytest.raises(ValueError, match=message):
+            trainer_of("eval_device=cpu", bad)
+    with pytest.raises(ValueError, match=r"eval_shards=2 needs eval_device=cpu"):
+        trainer_of("eval_shards=2")
+    # auto: at most half the cores, at least 8 envs a shard, an even split
+    assert [auto_eval_shards(n, c) for n, c in ((128, 16), (128, 2), (16, 16), (4, 64), (100, 16), (128, 64))] == \
+        [8, 1, 2, 1, 5, 16]
+
+
 def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_order(tmp_path):
     """A BackgroundEvaluator evaluates a copy taken at submit (the caller donates its arrays right after), in
     its own thread: rows after a running evaluation wait for it, the loop does not, and the rows come out in

@@ -30,7 +30,8 @@ from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
 from tqc_jax.tqc import make_tqc
-from tqc_jax.train import BackgroundEvaluator, TrainConfig, compile_concurrently, make_trainer, ready
+from tqc_jax.train import (BackgroundEvaluator, TrainConfig, auto_eval_shards, compile_concurrently, make_trainer,
+                           ready)
 
 _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
 
@@ -67,11 +68,13 @@ def build(cfg: Any, train_env: bool = True):
                   **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_device = _eval_device(cfg.get("eval_device"))
+    eval_envs = cfg.get("eval_envs", 16)
+    shards = _eval_shards(cfg.get("eval_shards", "auto"), eval_envs, eval_device)
     with jax.default_device(eval_device) if eval_device is not None else contextlib.nullcontext():
-        eval_env = envs.make(env_cfg["name"], cfg.get("eval_envs", 16), **env_kw)  # its arrays where it runs
+        eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)  # its arrays where it runs
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
-                           eval_device=eval_device)
+                           eval_device=eval_device, eval_shards=shards)
     return trainer, train_cfg, env
 
 
@@ -85,6 +88,19 @@ def _eval_device(name: Any) -> jax.Device | None:
         raise ValueError(f"eval_device={name!r} is invalid: must be null (the training device, in line) or cpu "
                          "(the host's CPU, in a background thread beside training)")
     return None if name is None else jax.devices(name)[0]
+
+
+def _eval_shards(value: Any, eval_envs: int, eval_device: jax.Device | None) -> int:
+    """`eval_shards`: auto (in line: 1; on the CPU: `train.auto_eval_shards`) or a positive divisor of eval_envs,
+    above 1 only with eval_device=cpu."""
+    if value == "auto":
+        return 1 if eval_device is None else auto_eval_shards(eval_envs, os.cpu_count() or 1)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or eval_envs % value:
+        raise ValueError(f"eval_shards={value!r} is invalid: must be auto or a positive divisor of "
+                         f"eval_envs={eval_envs}")
+    if value > 1 and eval_device is None:
+        raise ValueError(f"eval_shards={value!r} needs eval_device=cpu: an evaluation in line runs in one piece")
+    return value
 
 
 def env_options(env_cfg: dict) -> dict:
@@ -107,9 +123,10 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = Tru
     """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
     Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
     _refuse_other_loops_keys(cfg, TrainConfig, HostConfig, "gymnasium (host) environments")
-    if cfg.get("eval_device") is not None:
-        raise ValueError(f"eval_device={cfg['eval_device']!r} does not apply to gymnasium (host) environments: "
-                         "their evaluation steps host simulators already; leave it null")
+    for key, default in (("eval_device", None), ("eval_shards", "auto")):
+        if cfg.get(key, default) != default:
+            raise ValueError(f"{key}={cfg[key]!r} does not apply to gymnasium (host) environments: their evaluation "
+                             f"steps host simulators already; leave it {'null' if default is None else default}")
     host_fields = {f.name for f in dataclasses.fields(HostConfig)}
     host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     env_cfg = dict(cfg["env"])

@@ -186,11 +186,14 @@ class Trainer(NamedTuple):
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
-                 eval_early_exit: bool = True, eval_device: jax.Device | None = None) -> Trainer:
+                 eval_early_exit: bool = True, eval_device: jax.Device | None = None, eval_shards: int = 1) -> Trainer:
     """`env`, `eval_env`: from `envs.make(...)` (batched, auto-reset); `agent`: `make_tqc` / `make_sac`.
     `eval_early_exit=False` always steps evaluation `eval_episode_length` times, as Brax's evaluator does.
     `eval_device` (e.g. `jax.devices("cpu")[0]`): evaluation runs there, in a thread of its own beside training
-    (`BackgroundEvaluator`); build `eval_env` under `jax.default_device(eval_device)` so its arrays live there."""
+    (`BackgroundEvaluator`); build `eval_env` under `jax.default_device(eval_device)` so its arrays live there.
+    `eval_shards` (with `eval_device`): `eval_env` is one shard of the eval envs, and an evaluation steps that many."""
+    if eval_device is None and eval_shards != 1:
+        raise ValueError(f"eval_shards={eval_shards!r} needs an eval_device: evaluation in line runs in one piece")
     if getattr(env, "num_envs", cfg.num_envs) != cfg.num_envs:
         raise ValueError(f"num_envs={cfg.num_envs} does not match the environment's {env.num_envs}")
     obs_size, action_size = env.observation_size, env.action_size
@@ -362,7 +365,8 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
         init=jax.jit(init),
         iteration=SplitIteration(jax.jit(collect_steps, donate_argnums=0), jax.jit(learn_part, donate_argnums=0))
         if cfg.split_iteration else jax.jit(iteration, donate_argnums=0),
-        evaluate=jax.jit(evaluate) if eval_device is None else BackgroundEvaluator(evaluate_actor, eval_device),
+        evaluate=jax.jit(evaluate) if eval_device is None else BackgroundEvaluator(evaluate_actor, eval_device,
+                                                                                   eval_shards),
         policy=policy,
         collect=jax.jit(collect_only, donate_argnums=0),
     )
@@ -452,17 +456,29 @@ class BackgroundEvaluator:
     `device` at the evaluation point (a few hundred kB; the caller's arrays may be donated right after) and the
     episodes run there while the accelerator trains on. Evaluations run one at a time, in the order submitted.
 
+    `shards` > 1: `evaluate_actor` steps one shard of the eval envs (built with eval_envs / shards envs), and an
+    evaluation is `shards` calls of it, shard i reset from `fold_in(key, i)`, run in up to `threads` threads at
+    once (default: all); their statistics combine exactly into those of all the envs (equal shards: the mean of the
+    means, the variance from the means of squares, the min of the mins). XLA runs one CPU program on about one
+    core, so the threads are what use the host's cores: ant's 128 eval envs (2x256 actor) took 37 ms a step as one
+    call on 2 cores, 18.5 ms as 2 shards of 64 in 2 threads, 15.8 ms as 8 of 16 in 2 threads (and 47 ms as those 8
+    one after the other). With one shard the key is used as it is, and the result is the in-line `evaluate`'s.
+
     `submit(agent_state, stats, key)` returns a Future of the metrics (floats, plus `eval_s`: the seconds the
     evaluation itself took there); calling the object evaluates and waits. Its program is compiled for `device`
     at its first use, or ahead of time: `lower` takes the same abstract arguments as the jitted `evaluate`, and
     `compile_concurrently` hands the compile back through `set_compiled`.
     """
 
-    def __init__(self, evaluate_actor: Callable, device: jax.Device):
-        self.device = device
+    def __init__(self, evaluate_actor: Callable, device: jax.Device, shards: int = 1, threads: int | None = None):
+        _check_int("eval_shards", shards, 1)
+        self.device, self.shards = device, shards
+        self.threads = min(shards, threads or shards)
         self.jitted = jax.jit(evaluate_actor)
         self.program = _Compiled(self.jitted, None)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="evaluate")
+        self._shard_pool = ThreadPoolExecutor(self.threads, thread_name_prefix="evaluate-shard") \
+            if self.threads > 1 else None
 
     def _on_device(self, tree: Any) -> Any:
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(
@@ -485,13 +501,45 @@ class BackgroundEvaluator:
                                                     may_alias=False))
         return self._pool.submit(self._run, args)
 
+    def _shard(self, actor_params: Any, stats: RunningStats, key: jax.Array) -> dict[str, float]:
+        return {k: float(v) for k, v in jax.device_get(self.program(actor_params, stats, key)).items()}
+
     def _run(self, args: tuple) -> dict[str, float]:
         t = time.perf_counter()
-        out = {k: float(v) for k, v in jax.device_get(self.program(*args)).items()}
+        actor_params, stats, key = args
+        if self.shards == 1:
+            out = self._shard(actor_params, stats, key)
+        else:
+            keys = [jax.random.fold_in(key, i) for i in range(self.shards)]
+            if self._shard_pool is None:
+                parts = [self._shard(actor_params, stats, k) for k in keys]
+            else:
+                parts = list(self._shard_pool.map(lambda k: self._shard(actor_params, stats, k), keys))
+            out = combine_eval_stats(parts)
         return dict(out, eval_s=time.perf_counter() - t)
 
     def __call__(self, agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict[str, float]:
         return self.submit(agent_state, stats, key).result()
+
+
+def auto_eval_shards(eval_envs: int, cpus: int) -> int:
+    """`eval_shards=auto`: the most shards, at most half the host's cores, that split `eval_envs` evenly into
+    shards of at least 8 envs (one on a 2-core machine; 8 shards of 16 for 128 eval envs on 16 cores)."""
+    return max(d for d in range(1, max(1, cpus // 2) + 1) if eval_envs % d == 0 and (d == 1 or eval_envs // d >= 8))
+
+
+def combine_eval_stats(parts: list[dict[str, float]]) -> dict[str, float]:
+    """The evaluation statistics of equal-sized groups of envs as those of all of them: mean, population std,
+    min and max of `eval_return` and `eval_length`."""
+    out = {}
+    for name in ("eval_return", "eval_length"):
+        means = [p[f"{name}_mean"] for p in parts]
+        mean = sum(means) / len(parts)
+        square = sum(p[f"{name}_std"] ** 2 + m * m for p, m in zip(parts, means)) / len(parts)
+        out.update({f"{name}_mean": mean, f"{name}_std": math.sqrt(max(square - mean * mean, 0.0)),
+                    f"{name}_min": min(p[f"{name}_min"] for p in parts),
+                    f"{name}_max": max(p[f"{name}_max"] for p in parts)})
+    return out
 
 
 def compile_concurrently(trainer: Trainer, key: jax.Array, wait_for_evaluate: bool = True,
