@@ -641,6 +641,12 @@ def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_traini
         for k in ("eval_return_mean", "eval_return_min", "eval_length_mean", "critic_loss"):
             assert float(r[k]) == pytest.approx(float(e[k]), rel=1e-5), k
         assert float(r["eval_s"]) > 0 and "eval_s" not in e
+    from tqc_jax.evaluate import evaluate
+
+    saved = OmegaConf.load(background / "config.yaml")  # as a run saved with 2 shards of its 4 eval envs
+    saved.eval_shards = 2
+    OmegaConf.save(saved, background / "config.yaml")
+    assert evaluate(background, episodes=3)["episodes"] == 3  # 3 episodes: the run's shards are not imposed on them
     with pytest.raises(ValueError, match=r"eval_device='gpu' is invalid: must be null .* or cpu"):
         run(tiny_cfg(tmp_path / "bad", *base, "eval_device=gpu"))
     with pytest.raises(ValueError, match=r"eval_device='cpu' does not apply to gymnasium"):

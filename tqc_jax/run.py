@@ -713,6 +713,8 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
+    if "eval_shards" in cfg:
+        cfg["eval_shards"] = "auto"  # the run's shards split its own eval_envs, not these
     trainer, train_cfg, _ = build(cfg, train_env=False)
     try:
         step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane, step)
