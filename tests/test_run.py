@@ -696,6 +696,51 @@ def test_sharded_cpu_evaluation_is_its_shards_evaluated_in_line_and_pooled(tmp_p
         [8, 1, 2, 1, 5, 16]
 
 
+BACKGROUND_ON_ANOTHER_DEVICE = """
+import jax, jax.numpy as jnp, numpy as np
+import envs
+from tqc_jax.config import TQCConfig
+from tqc_jax.tqc import make_tqc
+from tqc_jax.train import TrainConfig, compile_concurrently, make_trainer
+train_dev, eval_dev = jax.devices()
+cfg = TrainConfig(num_envs=8, total_env_steps=10**6, buffer_capacity=512, batch_size=16, warmup_steps=16,
+                  learning_starts=16)
+env = envs.make("pendulum", 8, episode_length=30)
+agent = make_tqc(TQCConfig(n_critics=2, n_quantiles=5, critic_hidden=(16, 16), actor_hidden=(16, 16)),
+                 env.observation_size, env.action_size)
+inline = make_trainer(env, envs.make("pendulum", 4, episode_length=30), agent, cfg, eval_episode_length=30)
+with jax.default_device(eval_dev):
+    eval_env = envs.make("pendulum", 4, episode_length=30)
+trainer = compile_concurrently(make_trainer(env, eval_env, agent, cfg, eval_episode_length=30, eval_device=eval_dev),
+                               jax.random.key(0), wait_for_evaluate=False)
+state = trainer.init(jax.random.key(0))
+for _ in range(3):
+    state, _ = trainer.iteration(state)
+assert state.agent.actor_params is not None and next(iter(jax.tree.leaves(state.agent)[0].devices())) == train_dev
+key = jax.random.key(3)
+future = trainer.evaluate.submit(state.agent, state.obs_stats, key)
+ref = {k: float(v) for k, v in jax.device_get(inline.evaluate(state.agent, state.obs_stats, key)).items()}
+state, _ = trainer.iteration(state)  # donates the state the evaluation was submitted from
+got = future.result()
+for k, v in ref.items():
+    np.testing.assert_allclose(got[k], v, rtol=1e-5, atol=1e-5, err_msg=k)
+shardings = jax.tree.leaves(trainer.evaluate.lower(state.agent, state.obs_stats, key).compile().input_shardings)
+assert {d for s in shardings for d in s.device_set} == {eval_dev}, shardings  # the evaluation's program is eval_dev's
+print("OK", sorted(got))
+"""
+
+
+def test_a_background_evaluation_on_another_device_than_training_equals_the_in_line_one():
+    """Training on one device, evaluation on another (two host devices stand in for the GPU and the host's CPU):
+    the programs compile for their own devices, the copy survives the next donated iteration, the returns are the
+    in-line evaluation's."""
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip(),
+               JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", BACKGROUND_ON_ANOTHER_DEVICE], capture_output=True, text=True,
+                            timeout=300, cwd=REPO, env=env)
+    assert result.returncode == 0 and "OK" in result.stdout, result.stderr[-3000:]
+
+
 def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_order(tmp_path):
     """A BackgroundEvaluator evaluates a copy taken at submit (the caller donates its arrays right after), in
     its own thread: rows after a running evaluation wait for it, the loop does not, and the rows come out in
