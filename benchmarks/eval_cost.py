@@ -29,7 +29,7 @@ import jax
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def build(task: str, backend: str, n_envs: int, steps: int):
+def build(task: str, backend: str, n_envs: int, steps: int, eval_device=None, shards: int = 1):
     import envs
     from tqc_jax.config import TQCConfig
     from tqc_jax.tqc import make_tqc
@@ -41,7 +41,8 @@ def build(task: str, backend: str, n_envs: int, steps: int):
     eval_env = envs.make(task, n_envs, episode_length=steps, backend=backend)
     agent = make_tqc(TQCConfig(n_critics=2, critic_hidden=(32, 32), actor_hidden=(256, 256)),
                      env.observation_size, env.action_size)
-    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=steps, eval_early_exit=False)
+    trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=steps, eval_early_exit=False,
+                           eval_device=eval_device, eval_shards=shards)
     state = trainer.init(jax.random.key(0))
     return trainer, state
 
@@ -59,6 +60,26 @@ def time_calls(evaluate, args, repeats: int) -> tuple[float, list[float]]:
     return first, times
 
 
+def time_shards(a, n: int, shards: int) -> dict:
+    """eval_device=cpu with `shards` shards of n / shards envs, each in its own thread (tqc_jax.train's
+    BackgroundEvaluator, as the trainer runs it), the eval env built on the CPU."""
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):  # the eval env's arrays on the CPU, as tqc_jax.run builds it
+        trainer, state = build(a.task, a.backend, n // shards, a.steps, cpu, shards)
+    evaluator = trainer.evaluate
+    t = time.perf_counter()
+    evaluator(state.agent, state.obs_stats, jax.random.key(1))
+    first = time.perf_counter() - t
+    times = [evaluator(state.agent, state.obs_stats, jax.random.key(i + 2))["eval_s"] for i in range(a.repeats)]
+    med = statistics.median(times)
+    row = dict(task=a.task, backend=a.backend, eval_envs=n, steps=a.steps, device=f"cpu, {shards} shards in threads",
+               device_kind=cpu.device_kind, first_call_s=first, call_s=times, median_s=med,
+               ms_per_step=med / a.steps * 1e3, env_steps_per_s=n * a.steps / med, shards=shards)
+    print(f"cpu x{shards} {n:>5} envs: first {first:6.1f} s, then {med:7.3f} s ({row['ms_per_step']:.3f} ms/step)",
+          flush=True)
+    return row
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="ant")
@@ -67,6 +88,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--cpu", action="store_true", help="also time the evaluation on the host's CPU device")
+    p.add_argument("--cpu-shards", default="", help="also time eval_device=cpu's BackgroundEvaluator at these shard "
+                   "counts (comma-separated; each shard in its own thread), for every eval-env count they divide")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default="/tmp/eval_cost")
     a = p.parse_args()
@@ -94,6 +117,10 @@ def main() -> None:
             r = rows[-1]
             print(f"{place:>7} {n:>5} envs: first {first:6.1f} s, then {med:7.3f} s ({r['ms_per_step']:.3f} ms/step)",
                   flush=True)
+        for shards in [int(x) for x in a.cpu_shards.split(",") if x]:
+            if n % shards:
+                continue
+            rows.append(time_shards(a, n, shards))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval_cost.json").write_text(json.dumps(dict(rows=rows, command=" ".join(sys.argv),

@@ -7,13 +7,14 @@
 # parameters were trained) and result_s (when its return was known); the summary shows both for the goal.
 # SEEDS (default 0,1,2), B the budget of each run (62 s); about 70 s a run, so SEEDS=0,1 in a call shorter than 8 min.
 # The return-vs-time plot is drawn here afterwards: trainer_vs_brax.py plot DIR... --out DIR.
-# First (EC=0 skips it, ~2 min) what one evaluation costs on the GPU and on this host's CPU at 16 and 128 eval envs
-# (benchmarks/eval_cost.py, as eval_cost.sh); then seed pairs while LIMIT (590 s) leaves time for a whole pair.
+# First (EC=0 skips it, ~1.5 min) what one evaluation of 128 eval envs costs on the GPU in line and on this host's CPU
+# as eval_device=cpu runs it (8 shards of 16 in 8 threads on 16 cores: eval_shards=auto); then seed pairs while LIMIT
+# (590 s) leaves time for a whole pair.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs $OUT/ec
 B=${B:-62}; SEEDS=${SEEDS:-0,1,2}; L=${LIMIT:-590}
 if [ "${EC:-1}" = 1 ]; then
-  timeout 150 python benchmarks/eval_cost.py --task ant --envs 16,128 --cpu --repeats 2 --out $OUT/ec > $OUT/ec/ec.log 2>&1
+  timeout 150 python benchmarks/eval_cost.py --task ant --envs 128 --cpu-shards 8 --repeats 2 --out $OUT/ec > $OUT/ec/ec.log 2>&1
   tail -6 $OUT/ec/ec.log; pack ec.tgz ec; echo "eval cost done at $SECONDS s"
 fi
 python benchmarks/trainer_vs_brax.py ours --runs ant:E:positional:9 --budget-s 15 --eval-every-s 5 \
