@@ -17,10 +17,10 @@ if [ "${EC:-1}" = 1 ]; then
   timeout 150 python benchmarks/eval_cost.py --task ant --envs 128 --cpu-shards 8 --repeats 2 --out $OUT/ec > $OUT/ec/ec.log 2>&1
   tail -6 $OUT/ec/ec.log; pack ec.tgz ec; echo "eval cost done at $SECONDS s"
 fi
-python benchmarks/trainer_vs_brax.py ours --runs ant:E:positional:9 --budget-s 15 --eval-every-s 5 \
-  --compilation-cache /tmp/tqc_cc --out $OUT/fill > $OUT/logs/fill.log 2>&1   # the cache: cold compiles, CPU eval's too
-python benchmarks/trainer_vs_brax.py ours --runs ant:E:positional:9 --budget-s 15 --eval-every-s 5 --eval-device cpu \
-  --compilation-cache /tmp/tqc_cc --out $OUT/fill >> $OUT/logs/fill.log 2>&1
+# the cache: init's, the iteration's and the CPU evaluation's cold compiles (the in-line runs' GPU evaluate compiles
+# beside their training, as in every in-line run before: it delays their first evaluation, not their training)
+python benchmarks/trainer_vs_brax.py ours --runs ant:E:positional:9 --budget-s 12 --eval-every-s 5 --eval-device cpu \
+  --compilation-cache /tmp/tqc_cc --out $OUT/fill > $OUT/logs/fill.log 2>&1
 echo "cache filled at $SECONDS s"
 for s in ${SEEDS//,/ }; do
   [ $((L - SECONDS)) -lt $((2 * B + 40)) ] && { echo "no time for seed $s's pair"; break; }
