@@ -240,14 +240,13 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
     """(task, preset, backend, seed, train kwargs, algo kwargs, TrainConfig, env, trainer) of a run spec:
     the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length; `eval_device`
     "cpu": evaluation on the host's CPU beside training (`tqc_jax.train.BackgroundEvaluator`, eval_device=cpu)."""
-    import contextlib
-
     import jax
 
     import envs
     from tqc_jax.config import TQCConfig
+    from tqc_jax.run import eval_placement
     from tqc_jax.tqc import make_tqc
-    from tqc_jax.train import TrainConfig, auto_eval_shards, make_trainer
+    from tqc_jax.train import TrainConfig, make_trainer
 
     task, preset_name, backend, seed = _parse_spec(spec)
     preset_train, preset_algo = _preset_settings(preset_name)
@@ -261,9 +260,8 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
         episode_length, eval_envs = 50, 4
     cfg = TrainConfig(**train_kw)
     env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend, reset=reset)
-    device = jax.devices(eval_device)[0] if eval_device else None
-    shards = auto_eval_shards(eval_envs, os.cpu_count() or 1) if device is not None else 1  # eval_shards=auto
-    with jax.default_device(device) if device is not None else contextlib.nullcontext():
+    device, shards = eval_placement(eval_device, "auto", eval_envs)  # as tqc_jax.run: eval_shards=auto
+    with jax.default_device(device):
         eval_env = envs.make(task, eval_envs // shards, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
     # Brax's evaluator always unrolls the whole episode length: so does ours here, like for like

@@ -7,7 +7,6 @@ checkpoints of the whole training state (checkpoints/step_N) and the final polic
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import logging
@@ -67,11 +66,10 @@ def build(cfg: Any, train_env: bool = True):
                   action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
-    eval_device = _eval_device(cfg.get("eval_device"))
     eval_envs = cfg.get("eval_envs", 16)
-    shards = _eval_shards(cfg.get("eval_shards", "auto"), eval_envs, eval_device)
-    with jax.default_device(eval_device) if eval_device is not None else contextlib.nullcontext():
-        eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)  # its arrays where it runs
+    eval_device, shards = eval_placement(cfg.get("eval_device"), cfg.get("eval_shards", "auto"), eval_envs)
+    with jax.default_device(eval_device):  # the eval env's arrays where it runs (None: the default device)
+        eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
                            eval_device=eval_device, eval_shards=shards)
@@ -81,13 +79,15 @@ def build(cfg: Any, train_env: bool = True):
 EVAL_DEVICES = (None, "cpu")
 
 
-def _eval_device(name: Any) -> jax.Device | None:
-    """`eval_device`: null evaluates on the training device, in line; `cpu` on the host's CPU, in a thread
-    beside training (`train.BackgroundEvaluator`)."""
+def eval_placement(name: Any, shards: Any, eval_envs: int) -> tuple[jax.Device | None, int]:
+    """(device, shards) of the `eval_device` and `eval_shards` settings, validated: eval_device null evaluates on
+    the training device, in line; `cpu` on the host's CPU, in a thread beside training (`train.BackgroundEvaluator`).
+    The eval env is then built under `jax.default_device(device)` with eval_envs / shards envs."""
     if name not in EVAL_DEVICES:
         raise ValueError(f"eval_device={name!r} is invalid: must be null (the training device, in line) or cpu "
                          "(the host's CPU, in a background thread beside training)")
-    return None if name is None else jax.devices(name)[0]
+    device = None if name is None else jax.devices(name)[0]
+    return device, _eval_shards(shards, eval_envs, device)
 
 
 def _eval_shards(value: Any, eval_envs: int, eval_device: jax.Device | None) -> int:
