@@ -522,15 +522,30 @@ def test_render_of_a_gym_run_is_a_video_of_its_policys_episode(lanes_run, tmp_pa
     assert json.loads((run_dir / "evaluation_lane1.json").read_text())["render"] == render
     video = Image.open(render["video"])  # no ffmpeg here: a GIF, frames scaled to 320 wide
     frames, ms = [], 0  # Pillow merges equal consecutive frames into one, adding up their durations;
-    # Pendulum's 30 fps is 30 ms a frame at the GIF's 10-ms resolution
+    # Pendulum's 30 fps: 201 frames play in 6.7 s, the frame times in the GIF's 10-ms steps (30 or 40 ms)
     for i in range(video.n_frames):
         video.seek(i)
         frames.append(np.asarray(video.convert("RGB")))
         ms += video.info["duration"]
-    assert len(ref_frames) == 201 and ms == 201 * 30 and frames[0].shape == (320, 320, 3)
+    assert len(ref_frames) == 201 and ms == 6700 and frames[0].shape == (320, 320, 3)
     first = np.asarray(Image.fromarray(ref_frames[0]).resize((320, 320)), np.float64)
     assert np.abs(frames[0] - first).mean() < 8  # the reference's first frame, up to the GIF's palette
     assert any(np.abs(f - frames[0]).mean() > 1 for f in frames[1:])  # and the pendulum moves
+
+
+@pytest.mark.parametrize("fps,every", [(30, 1), (50, 1), (20, 1), (67, 2), (125, 3), (500, 10)])
+def test_gif_frame_times_play_at_real_speed(fps, every):
+    """A GIF's frame times are 10-ms steps and browsers play one under 20 ms at 100 ms: above 50 fps only every
+    k-th frame is kept, and the kept frames' times add up to the episode's length at real speed."""
+    from tqc_jax.evaluate import gif_durations, gif_timing
+
+    k, kept_fps = gif_timing(fps)
+    assert (k, kept_fps) == (every, pytest.approx(fps / every)) and kept_fps <= 50
+    frames = 1001 // k + 1
+    durations = gif_durations(frames, kept_fps)
+    assert len(durations) == frames and min(durations) >= 20 and all(d % 10 == 0 for d in durations)
+    assert abs(sum(durations) - 1000 * frames / kept_fps) <= 5  # within the last step's rounding
+    assert max(durations) - min(durations) <= 10
 
 
 def test_num_seeds_is_validated_and_host_only(tmp_path):

@@ -643,10 +643,16 @@ def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_traini
         assert float(r["eval_s"]) > 0 and "eval_s" not in e
     from tqc_jax.evaluate import evaluate
 
-    saved = OmegaConf.load(background / "config.yaml")  # as a run saved with 2 shards of its 4 eval envs
-    saved.eval_shards = 2
+    from tqc_jax.run import usable_cpus
+    from tqc_jax.train import auto_eval_shards
+
+    saved = OmegaConf.load(background / "config.yaml")
+    assert saved.eval_shards == auto_eval_shards(4, usable_cpus())  # auto pinned: a resume elsewhere keeps it
+    saved.eval_shards = 2  # as a run saved with 2 shards of its 4 eval envs
     OmegaConf.save(saved, background / "config.yaml")
-    assert evaluate(background, episodes=3)["episodes"] == 3  # 3 episodes: the run's shards are not imposed on them
+    # 3 episodes: the run's shards are not imposed on them; evaluated in line, as the in-line run's same policy
+    got, ref = evaluate(background, episodes=3, seed=4), evaluate(inline, episodes=3, seed=4)
+    assert got["episodes"] == 3 and got["eval_return_mean"] == pytest.approx(ref["eval_return_mean"], rel=1e-5)
     with pytest.raises(ValueError, match=r"eval_device='gpu' is invalid: must be null .* or cpu"):
         run(tiny_cfg(tmp_path / "bad", *base, "eval_device=gpu"))
     with pytest.raises(ValueError, match=r"eval_device='cpu' does not apply to gymnasium"):
@@ -777,12 +783,56 @@ def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_orde
     assert [int(r["env_steps"]) for r in rows] == [0, 1, 2, 3, 4]
     assert [r["eval_return_mean"] for r in rows] == ["0.0", "", "", "12.0", ""]
     assert float(rows[0]["eval_length_mean"]) == pytest.approx(float(jax.random.uniform(key)))
+    # on the way out (an interrupt, a fault): the evaluation running is waited for (the process would wait for
+    # its thread anyway) and written; one still queued behind it is cancelled, its training row kept without it
     gate.clear()
     out = _MetricsLog(tmp_path / "out.csv", None, evaluator)
     out.add({"env_steps": 5}, (SimpleAgent(w), jnp.float32(0), key))
-    out.close()  # an interrupt: the training row is kept without the evaluation still running
-    assert list(csv.DictReader((tmp_path / "out.csv").open())) == [{"env_steps": "5"}]
+    out.add({"env_steps": 6}, (SimpleAgent(w), jnp.float32(1), key))
+    closing = threading.Thread(target=out.close)
+    closing.start()
+    closing.join(0.5)
+    assert closing.is_alive()  # waiting for the running one ...
     gate.set()
+    closing.join(30)
+    assert not closing.is_alive()
+    rows = list(csv.DictReader((tmp_path / "out.csv").open()))
+    assert [(r["env_steps"], r.get("eval_return_mean")) for r in rows] == [("5", "9.0"), ("6", "")]
+
+
+def test_a_failed_background_evaluation_stops_the_run_without_losing_a_row(tmp_path):
+    """The evaluation's error reaches the loop at its next row, naming the step, once that row is written
+    without it; the rows after it are still written and TensorBoard is closed on the way out."""
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import BackgroundEvaluator
+
+    def boom(x):
+        raise RuntimeError("eval env blew up")
+
+    def evaluate_actor(w, stats, key):
+        return {"eval_return_mean": jax.pure_callback(boom, jax.ShapeDtypeStruct((), jnp.float32), w.sum())}
+
+    class Writer:
+        closed, scalars = False, []
+
+        def add_scalar(self, k, v, step):
+            self.scalars.append((k, step))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            self.closed = True
+
+    writer = Writer()
+    log = _MetricsLog(tmp_path / "metrics.csv", writer, BackgroundEvaluator(evaluate_actor, jax.devices("cpu")[0]))
+    log.add({"env_steps": 1, "critic_loss": 0.5}, (SimpleAgent(jnp.zeros(2)), jnp.float32(0), jax.random.key(0)))
+    with pytest.raises(RuntimeError, match="(?s)the evaluation at env step 1 failed on eval_device=cpu: .*blew up"):
+        log.add({"env_steps": 2, "critic_loss": 0.25}, wait=True)
+    log.close()  # the run's `finally`
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [(r["env_steps"], r["critic_loss"]) for r in rows] == [("1", "0.5"), ("2", "0.25")]
+    assert "eval_return_mean" not in rows[0] and writer.closed and ("critic_loss", 2) in writer.scalars
 
 
 class SimpleAgent(NamedTuple):

@@ -21,6 +21,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
 
 import json
+import math
 import sys
 from collections.abc import Iterable
 from pathlib import Path
@@ -167,10 +168,25 @@ def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_ma
         return image.convert("P", palette=Image.Palette.ADAPTIVE)  # a third of RGB's memory; GIF is paletted anyway
 
     path = run_dir / "render.gif"
-    images = [small(first)] + [small(frame) for frame in frames]
-    ms = 10 * max(round(100 / fps), 2)  # a GIF's frame times are in 10-ms steps
-    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
+    every, kept_fps = gif_timing(fps)
+    images = [small(first)] + [small(frame) for i, frame in enumerate(frames, 1) if i % every == 0]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=gif_durations(len(images), kept_fps),
+                   loop=0)
     return str(path)
+
+
+def gif_timing(fps: float) -> tuple[int, float]:
+    """(keep every k-th frame, the kept frames' rate) for a GIF: browsers play a frame shorter than 20 ms at
+    100 ms, so above 50 fps only every k-th frame is kept, k the least that brings the rate to 50 or below."""
+    every = max(1, math.ceil(fps / 50 - 1e-9))
+    return every, fps / every
+
+
+def gif_durations(n: int, fps: float) -> list[int]:
+    """Each of `n` frames' time in ms, in the GIF's 10-ms steps, frame i ending at the 10 ms nearest to
+    (i + 1)/fps s: the times add up to the episode's length at real speed (30 fps: 30, 40, 30, ...)."""
+    ends = [10 * round(100 * i / fps) for i in range(n + 1)]
+    return [b - a for a, b in zip(ends, ends[1:])]
 
 
 def main(argv: list[str] | None = None) -> None:

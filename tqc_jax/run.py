@@ -94,13 +94,22 @@ def _eval_shards(value: Any, eval_envs: int, eval_device: jax.Device | None) -> 
     """`eval_shards`: auto (in line: 1; on the CPU: `train.auto_eval_shards`) or a positive divisor of eval_envs,
     above 1 only with eval_device=cpu."""
     if value == "auto":
-        return 1 if eval_device is None else auto_eval_shards(eval_envs, os.cpu_count() or 1)
+        return 1 if eval_device is None else auto_eval_shards(eval_envs, usable_cpus())
     if isinstance(value, bool) or not isinstance(value, int) or value < 1 or eval_envs % value:
         raise ValueError(f"eval_shards={value!r} is invalid: must be auto or a positive divisor of "
                          f"eval_envs={eval_envs}")
     if value > 1 and eval_device is None:
         raise ValueError(f"eval_shards={value!r} needs eval_device=cpu: an evaluation in line runs in one piece")
     return value
+
+
+def usable_cpus() -> int:
+    """The cores this process may run on (its affinity: a cgroup, `taskset` or a scheduler's share), not the
+    machine's count."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # no affinity API (macOS, Windows)
+        return os.cpu_count() or 1
 
 
 def env_options(env_cfg: dict) -> dict:
@@ -267,6 +276,10 @@ def run(cfg: Any) -> Path:
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
+    if cfg.get("eval_device") is not None and cfg.get("eval_shards", "auto") == "auto":
+        # pinned (config.yaml keeps it): the episodes an evaluation draws follow its shard count, so a resume on a
+        # host with other cores evaluates the same ones
+        cfg["eval_shards"] = eval_placement(cfg["eval_device"], "auto", cfg.get("eval_envs", 16))[1]
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
     run_dir = Path(resume or cfg.get("run_dir") or
@@ -346,11 +359,12 @@ def run(cfg: Any) -> Path:
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
-        log.close()
         # a reward or observation gone non-finite since the last logging point must not reach a checkpoint:
         # the run then stops on that (NonFiniteError) and the last periodic checkpoint stays the good one
         watch.check()
         _check_finite(int(state.env_steps), {}, state.env_state.obs)
+        # the checkpoint first, the rows (`finally`) after: writing them may wait for an evaluation still
+        # running, and a second signal meanwhile must not cost the checkpoint
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
         raise
     finally:
@@ -414,18 +428,28 @@ class _MetricsLog:
     def flush(self, wait: bool = False, final: bool = False) -> None:
         """Write the queued rows whose evaluations are done (or can run at once), in order, up to the first
         still running or waiting for its program; all of them, waiting, with `wait`. `final` (a run on its way
-        out) writes them all now, each with its evaluation only where that needs no wait."""
+        out) writes them all now: a background evaluation that is running is waited for (it ends before the
+        process can anyway), one still queued is cancelled, and an in-line one still compiling is not waited
+        for; those rows are written without their evaluation. A background evaluation that failed raises
+        here after its row is written without it, so the rows after it are not lost; with `final` it is only
+        reported, since the run is already ending on its own account."""
+        if final and not wait:  # the queued ones first: one let go by a finished predecessor would start
+            for _, evaluation in self.pending:
+                if isinstance(evaluation, Future):
+                    evaluation.cancel()  # False, and nothing changes, for one running or done
         while self.pending:
             row, evaluation = self.pending[0]
             done = self._done(evaluation)
             if not (done or wait or final):
                 return
+            failure = None
             if isinstance(evaluation, Future):
-                if done or wait:
-                    row.update(evaluation.result())
-                    self.last_eval = row["eval_return_mean"]
-                else:
-                    evaluation.cancel()  # a queued one does not run; a running one ends in its thread
+                if not evaluation.cancelled():  # done, or running (then waited for), or waited for with `wait`
+                    try:
+                        row.update(evaluation.result())
+                        self.last_eval = row["eval_return_mean"]
+                    except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
+                        failure = e
             elif evaluation is not None and (done or wait):
                 row.update(_scalars(self.evaluate(*evaluation)))
                 self.last_eval = row["eval_return_mean"]
@@ -436,14 +460,21 @@ class _MetricsLog:
                     if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
                         self.writer.add_scalar(k, v, row["env_steps"])
                 self.writer.flush()
+            if failure is not None:
+                if not final:
+                    raise RuntimeError(f"the evaluation at env step {row['env_steps']:,} failed on "
+                                       f"eval_device=cpu: {type(failure).__name__}: {failure}") from failure
+                print(f"warning: the evaluation at env step {row['env_steps']:,} failed "
+                      f"({type(failure).__name__}: {failure}); its row is written without it", file=sys.stderr)
 
     def close(self) -> None:
-        """Write what is queued, evaluated where that needs no wait (a program still compiling or an evaluation
-        still running is not waited for), and close TensorBoard."""
-        self.flush(final=True)
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
+        """Write what is queued (see `flush(final=True)`) and close TensorBoard, also where a row cannot be written."""
+        try:
+            self.flush(final=True)
+        finally:
+            if self.writer is not None:
+                self.writer.close()
+                self.writer = None
 
 
 class _Progress:
@@ -713,8 +744,11 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
-    if "eval_shards" in cfg:
-        cfg["eval_shards"] = "auto"  # the run's shards split its own eval_envs, not these
+    # evaluated in line, on the default device: a background evaluation's episodes follow its shard count, which
+    # follows the host's cores, and the same run, checkpoint and seed must give the same numbers on every machine
+    for key, default in (("eval_device", None), ("eval_shards", "auto")):
+        if key in cfg:
+            cfg[key] = default
     trainer, train_cfg, _ = build(cfg, train_env=False)
     try:
         step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane, step)

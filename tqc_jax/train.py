@@ -18,6 +18,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tqc_jax import buffer
 from tqc_jax.agent import Agent, AgentState, Transition, mean_metrics
@@ -538,8 +539,9 @@ def combine_eval_stats(parts: list[dict[str, float]]) -> dict[str, float]:
         mean = sum(means) / len(parts)
         square = sum(p[f"{name}_std"] ** 2 + m * m for p, m in zip(parts, means)) / len(parts)
         out.update({f"{name}_mean": mean, f"{name}_std": math.sqrt(max(square - mean * mean, 0.0)),
-                    f"{name}_min": min(p[f"{name}_min"] for p in parts),
-                    f"{name}_max": max(p[f"{name}_max"] for p in parts)})
+                    # NumPy's: a NaN in any shard is the pooled value's, as jnp.min over all envs in line gives
+                    f"{name}_min": float(np.min([p[f"{name}_min"] for p in parts])),
+                    f"{name}_max": float(np.max([p[f"{name}_max"] for p in parts]))})
     return out
 
 
