@@ -228,6 +228,27 @@ def test_pendulum_v1_learns_through_the_cli(tmp_path):
     assert final > random + 500, (final, random)  # random ≈ -1200; a learned swing-up is above -700
 
 
+def test_droq_preset_learns_pendulum_v1_in_a_thousand_env_steps(tmp_path):
+    """algo=droq: two TQC critics with dropout and LayerNorm, the actor stepped once per transition
+    (policy_delay = utd), here at UTD 10 with 64-wide networks: 1,000 learning env steps (random ≈ −1,200)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        preset = OmegaConf.to_container(compose("config", overrides=["env=bipedal_walker", "algo=droq"]))
+        cfg = compose("config", overrides=[
+            "algo=droq", "env=gym", "env.id=Pendulum-v1", "num_envs=1", "utd=10", "algo.policy_delay=10",
+            "total_env_steps=1200", "warmup_steps=200", "learning_starts=200", "eval_every=1200", "eval_envs=5",
+            "checkpoint_every=1200", "algo.critic_hidden=[64,64]", "algo.actor_hidden=[64,64]", "batch_size=128",
+            f"run_dir={tmp_path / 'droq'}", "progress=false"])
+    algo = preset["algo"]
+    assert (algo["n_critics"], algo["critic_dropout"], algo["critic_layer_norm"]) == (2, 0.01, True)
+    assert algo["policy_delay"] == preset["utd"] == 20 and preset["warmup_steps"] == 5000
+    last = list(csv.DictReader((run(cfg) / "metrics.csv").open()))[-1]
+    assert float(last["actor_updated"]) == pytest.approx(0.1)  # one actor step in ten updates
+    assert float(last["eval_return_mean"]) > _random_pendulum_return() + 700, last["eval_return_mean"]
+
+
 def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path):
     from tqc_jax import checkpoint
 

@@ -69,3 +69,53 @@ def test_bfloat16_compute_is_close_to_float32(key):
     a, b = f32.apply(params, obs, act), bf16.apply(params, obs, act)
     assert b.dtype == jnp.float32 and jax.tree.leaves(params)[0].dtype == jnp.float32
     assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a)) < 2e-2
+
+
+def _np_layer_norm(x, scale, bias, eps=1e-6):
+    mean = x.mean(axis=-1, keepdims=True)
+    var = ((x - mean) ** 2).mean(axis=-1, keepdims=True)
+    return (x - mean) / np.sqrt(var + eps) * scale + bias
+
+
+def test_critic_dropout_is_droq_order_and_matches_a_numpy_forward_pass(key):
+    """Dense → Dropout → LayerNorm → ReLU: each dropped unit is 0, each kept one scaled by 1/(1−p), about a
+    fraction p dropped; the output is the NumPy forward pass with those masks."""
+    p, hidden = 0.25, (64, 32)
+    critic = Critic(3, hidden, layer_norm=True, dropout_rate=p, deterministic=False)
+    obs, act = jax.random.normal(key, (256, 5)), jax.random.uniform(jax.random.key(7), (256, 2), minval=-1)
+    params = critic.init(key, obs, act)
+    out, state = critic.apply(params, obs, act, rngs={"dropout": jax.random.key(1)}, capture_intermediates=True)
+    w, seen = params["params"]["MLP_0"], state["intermediates"]["MLP_0"]
+    x = np.concatenate([np.asarray(obs), np.asarray(act)], axis=1).astype(np.float64)
+    dropped = []
+    for i in range(len(hidden)):
+        h = x @ np.asarray(w[f"Dense_{i}"]["kernel"]) + np.asarray(w[f"Dense_{i}"]["bias"])
+        after = np.asarray(seen[f"Dropout_{i}"]["__call__"][0], np.float64)
+        mask = after != 0.0
+        np.testing.assert_allclose(after[mask], h[mask] / (1 - p), rtol=1e-5, atol=1e-6)
+        dropped.append(1.0 - mask.mean())
+        ln = w[f"LayerNorm_{i}"]
+        x = np.maximum(_np_layer_norm(h * mask / (1 - p), np.asarray(ln["scale"]), np.asarray(ln["bias"])), 0.0)
+    expected = x @ np.asarray(w[f"Dense_{len(hidden)}"]["kernel"]) + np.asarray(w[f"Dense_{len(hidden)}"]["bias"])
+    np.testing.assert_allclose(np.asarray(out), expected, rtol=1e-4, atol=1e-5)
+    for frac, units in zip(dropped, (256 * 64, 256 * 32)):
+        assert abs(frac - p) < 5 * math.sqrt(p * (1 - p) / units), (frac, p)
+
+
+def test_ensemble_dropout_draws_a_mask_per_critic_and_is_off_by_default(key):
+    obs, act = jax.random.normal(key, (16, 5)), jnp.zeros((16, 2))
+    plain = CriticEnsemble(3, 4, (32, 32), layer_norm=True)
+    droq = CriticEnsemble(3, 4, (32, 32), layer_norm=True, dropout_rate=0.1)
+    params = plain.init(key, obs, act)
+    # the parameter tree does not depend on the rate (a DroQ checkpoint is a plain one), and the default call
+    # is the network without dropout
+    assert jax.tree.structure(params) == jax.tree.structure(droq.init(key, obs, act))
+    np.testing.assert_array_equal(np.asarray(droq.apply(params, obs, act)), np.asarray(plain.apply(params, obs, act)))
+    # three identical critics: without dropout equal outputs; with it each critic draws its own masks
+    same = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape), params)
+    train = lambda k: np.asarray(droq.apply(same, obs, act, deterministic=False, rngs={"dropout": k}))  # noqa: E731
+    np.testing.assert_allclose(np.asarray(plain.apply(same, obs, act))[:, 0], np.asarray(plain.apply(same, obs, act))[:, 2])
+    a, b = train(jax.random.key(1)), train(jax.random.key(2))
+    assert not np.allclose(a[:, 0], a[:, 1]) and not np.allclose(a[:, 1], a[:, 2])
+    assert not np.allclose(a, b)
+    np.testing.assert_array_equal(a, train(jax.random.key(1)))

@@ -3,13 +3,15 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import ACT, OBS, agent_for, jit_update, random_batch, tiny_sac
 
 from tqc_jax.networks import sample_tanh_gaussian
 
 
-def test_critic_loss_matches_numpy_derivation(key):
-    cfg = tiny_sac(gamma=0.97)
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_critic_loss_matches_numpy_derivation(key, dropout):
+    cfg = tiny_sac(gamma=0.97, critic_dropout=dropout)
     sac = agent_for(cfg)
     state = sac.init(key)
     target = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(key, x.shape), state.target_critic_params)
@@ -18,14 +20,23 @@ def test_critic_loss_matches_numpy_derivation(key):
     loss, metrics = jax.jit(sac.critic_loss)(
         state.critic_params, target, state.actor_params, alpha, state.hparams, batch, loss_key
     )
+    if dropout:  # DroQ: the next action, the target's masks and the critics' masks from three keys
+        action_key, target_key, online_key = jax.random.split(loss_key, 3)
+        kw = lambda k: dict(deterministic=False, rngs={"dropout": k})  # noqa: E731
+    else:
+        action_key, target_key, online_key = loss_key, None, None
+        kw = lambda k: {}  # noqa: E731
     mean, log_std = sac.actor.apply(state.actor_params, batch.next_obs)
-    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, loss_key))
-    next_q = np.asarray(sac.critic.apply(target, batch.next_obs, next_action))[..., 0].min(axis=1)  # (B,)
+    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, action_key))
+    next_q = np.asarray(sac.critic.apply(target, batch.next_obs, next_action, **kw(target_key)))[..., 0].min(axis=1)
     y = np.asarray(batch.reward) + 0.97 * np.asarray(batch.discount) * (next_q - 0.2 * next_log_prob)
-    q = np.asarray(sac.critic.apply(state.critic_params, batch.obs, batch.action))[..., 0]  # (B, 2)
+    q = np.asarray(sac.critic.apply(state.critic_params, batch.obs, batch.action, **kw(online_key)))[..., 0]  # (B, 2)
     expected = sum(0.5 * np.mean((q[:, n] - y) ** 2) for n in range(2))
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
     np.testing.assert_allclose(float(metrics["mean_target"]), y.mean(), rtol=1e-5, atol=1e-6)
+    if dropout:  # not the loss of the critics without their masks
+        q_plain = np.asarray(sac.critic.apply(state.critic_params, batch.obs, batch.action))[..., 0]
+        assert abs(sum(0.5 * np.mean((q_plain[:, n] - y) ** 2) for n in range(2)) - expected) > 1e-4 * expected
 
 
 def test_same_contract_as_tqc(key):

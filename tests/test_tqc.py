@@ -19,8 +19,20 @@ def np_quantile_huber(theta, y, kappa):
     return np.mean(np.abs(tau[None, None, :, None] - (u < 0)) * h)
 
 
-def test_critic_loss_matches_numpy_derivation(key):
-    cfg = tiny_tqc(n_critics=3, n_quantiles=6, n_dropped_per_critic=2, gamma=0.95)
+def _critic_keys(loss_key, dropout):
+    """The keys the critic loss draws its next action and (with dropout, DroQ) its target's and critic's masks
+    from; the critic as the loss calls it, for each."""
+    if not dropout:
+        return loss_key, (lambda critic, p, o, a: critic.apply(p, o, a)), (lambda critic, p, o, a: critic.apply(p, o, a))
+    action_key, target_key, online_key = jax.random.split(loss_key, 3)
+    def with_masks(k):
+        return lambda critic, p, o, a: critic.apply(p, o, a, deterministic=False, rngs={"dropout": k})
+    return action_key, with_masks(target_key), with_masks(online_key)
+
+
+@pytest.mark.parametrize("dropout", [0.0, 0.2])
+def test_critic_loss_matches_numpy_derivation(key, dropout):
+    cfg = tiny_tqc(n_critics=3, n_quantiles=6, n_dropped_per_critic=2, gamma=0.95, critic_dropout=dropout)
     tqc = make_tqc(cfg, OBS, ACT)
     state = tqc.init(key)
     # make the target critic differ from the online one, so using the wrong one is caught
@@ -31,18 +43,50 @@ def test_critic_loss_matches_numpy_derivation(key):
         state.critic_params, target, state.actor_params, alpha, state.hparams, batch, loss_key
     )
 
+    action_key, target_critic, online_critic = _critic_keys(loss_key, dropout)
     mean, log_std = tqc.actor.apply(state.actor_params, batch.next_obs)
-    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, loss_key))
-    next_atoms = np.asarray(tqc.critic.apply(target, batch.next_obs, next_action), np.float64)  # (B, N, M)
-    kept = np.sort(next_atoms.reshape(12, -1), axis=1)[:, : 3 * (6 - 2)]
+    next_action, next_log_prob = map(np.asarray, sample_tanh_gaussian(mean, log_std, action_key))
     r, disc = np.asarray(batch.reward), np.asarray(batch.discount)
-    y = r[:, None] + 0.95 * disc[:, None] * (kept - 0.3 * next_log_prob[:, None])
-    theta = np.asarray(tqc.critic.apply(state.critic_params, batch.obs, batch.action), np.float64)
-    np.testing.assert_allclose(float(loss), np_quantile_huber(theta, y, 1.0), rtol=1e-5)
+
+    def np_loss(target_critic, online_critic):
+        next_atoms = np.asarray(target_critic(tqc.critic, target, batch.next_obs, next_action), np.float64)  # (B, N, M)
+        kept = np.sort(next_atoms.reshape(12, -1), axis=1)[:, : 3 * (6 - 2)]
+        y = r[:, None] + 0.95 * disc[:, None] * (kept - 0.3 * next_log_prob[:, None])
+        theta = np.asarray(online_critic(tqc.critic, state.critic_params, batch.obs, batch.action), np.float64)
+        return np_quantile_huber(theta, y, 1.0), y, theta
+
+    expected, y, theta = np_loss(target_critic, online_critic)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    if dropout:  # the masks act in the target critic and in the online one, each drawn from its own key
+        _, plain, _ = _critic_keys(loss_key, 0.0)
+        for other in (np_loss(plain, online_critic), np_loss(target_critic, plain), np_loss(online_critic, target_critic)):
+            assert abs(other[0] - expected) > 1e-4 * abs(expected)
     np.testing.assert_allclose(float(metrics["mean_target"]), y.mean(), rtol=1e-5)
     np.testing.assert_allclose(float(metrics["mean_q"]), theta.mean(), rtol=1e-5, atol=1e-7)
     # the dropped atoms, per critic, add up to N·d
     np.testing.assert_allclose(float(metrics["dropped_per_critic"].sum()), 3 * 2, rtol=1e-6)
+
+
+def test_actor_loss_with_critic_dropout_sees_the_updated_critics_through_masks(key):
+    """DroQ's actor objective: α log π(a|s) − mean of the just-updated critics' atoms, the critics called with
+    their dropout active (masks from the actor's key), not without it."""
+    tqc = make_tqc(tiny_tqc(critic_dropout=0.3), OBS, ACT)
+    state = tqc.init(key)
+    batch = random_batch(jax.random.key(1), 32)
+    new, metrics = jax.jit(tqc.update_fn)(state, batch)
+    _, _, actor_key = jax.random.split(state.key, 3)
+    sample_key, dropout_key = jax.random.split(actor_key)
+    mean, log_std = tqc.actor.apply(state.actor_params, batch.obs)
+    action, log_prob = sample_tanh_gaussian(mean, log_std, sample_key)
+    alpha = float(np.exp(np.asarray(state.log_alpha)))
+
+    def np_actor_loss(**kw):
+        atoms = np.asarray(tqc.critic.apply(new.critic_params, batch.obs, action, **kw), np.float64)
+        return np.mean(alpha * np.asarray(log_prob, np.float64) - atoms.mean(axis=(1, 2)))
+
+    expected = np_actor_loss(deterministic=False, rngs={"dropout": dropout_key})
+    np.testing.assert_allclose(float(metrics["actor_loss"]), expected, rtol=1e-5, atol=1e-6)
+    assert abs(np_actor_loss() - expected) > 1e-4 * abs(expected)
 
 
 def test_no_gradient_reaches_target_critic_or_actor(key):

@@ -25,7 +25,7 @@ import optax
 
 from tqc_jax import losses
 from tqc_jax.config import _ActorCriticConfig
-from tqc_jax.networks import Actor, CriticEnsemble, sample_tanh_gaussian
+from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, sample_tanh_gaussian
 
 Params = Any
 Metrics = dict[str, jax.Array]
@@ -191,9 +191,10 @@ def make_agent(
         target_critic_params = losses.polyak(state.target_critic_params, critic_params, hp.tau)
 
         def actor_objective(actor_params):
+            sample_key, dropout_key = (actor_key, None) if critic.dropout_rate == 0.0 else jax.random.split(actor_key)
             mean, log_std = actor.apply(actor_params, batch.obs)
-            action, log_prob = sample_tanh_gaussian(mean, log_std, actor_key)
-            value = actor_value(critic.apply(critic_params, batch.obs, action), hp)  # (B,)
+            action, log_prob = sample_tanh_gaussian(mean, log_std, sample_key)
+            value = actor_value(apply_critic(critic, critic_params, batch.obs, action, dropout_key), hp)  # (B,)
             return losses.actor_loss(alpha, log_prob, value), log_prob
 
         def actor_step(_):

@@ -74,6 +74,7 @@ class _ActorCriticConfig:
     critic_hidden: tuple[int, ...] = (256, 256)
     actor_hidden: tuple[int, ...] = (256, 256)
     critic_layer_norm: bool = False
+    critic_dropout: float = 0.0  # DroQ's dropout rate in the critics (0.01 there), Dense → Dropout → LayerNorm → ReLU
     gamma: float = 0.99
     tau: float = 0.005
     actor_lr: float = 3e-4
@@ -90,6 +91,7 @@ class _ActorCriticConfig:
         object.__setattr__(self, "critic_hidden", _check_hidden("critic_hidden", self.critic_hidden))
         object.__setattr__(self, "actor_hidden", _check_hidden("actor_hidden", self.actor_hidden))
         _check_bool("critic_layer_norm", self.critic_layer_norm)
+        _check_real("critic_dropout", self.critic_dropout, 0.0, 1.0, lo_open=False, hi_open=True)
         for name in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr"):
             check_hparam(name, name, getattr(self, name))
         _check_bool("autotune_alpha", self.autotune_alpha)

@@ -48,17 +48,23 @@ class Dense(nn.Module):
 
 
 class MLP(nn.Module):
-    """ReLU MLP; optional LayerNorm before each activation (as in DroQ / FastSAC critics)."""
+    """ReLU MLP; optional dropout and LayerNorm before each activation, in DroQ's order
+    (Dense → Dropout → LayerNorm → ReLU; Hiraoka et al., 2022). Dropout has no parameters, so the
+    parameter tree does not depend on its rate; it is active only where `deterministic` is False."""
 
     hidden: Sequence[int]
     out: int
     layer_norm: bool = False
     compute_dtype: str = "float32"
+    dropout_rate: float = 0.0
+    deterministic: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
             x = Dense(width, self.compute_dtype)(x)
+            if self.dropout_rate > 0.0:
+                x = nn.Dropout(self.dropout_rate, deterministic=self.deterministic)(x)
             if self.layer_norm:
                 x = nn.LayerNorm()(x)
             x = nn.relu(x)
@@ -98,30 +104,47 @@ class Critic(nn.Module):
     hidden: Sequence[int]
     layer_norm: bool = False
     compute_dtype: str = "float32"
+    dropout_rate: float = 0.0
+    deterministic: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden, self.n_outputs, self.layer_norm, self.compute_dtype)(x)
+        return MLP(self.hidden, self.n_outputs, self.layer_norm, self.compute_dtype, self.dropout_rate,
+                   self.deterministic, name="MLP_0")(x)
+
+
+def apply_critic(critic: "CriticEnsemble", params, obs: jax.Array, action: jax.Array, key: jax.Array) -> jax.Array:
+    """The critic as training calls it: with its dropout active, masks drawn from `key` (DroQ; the
+    target critic too, as DroQ and SBX do); the plain deterministic call where it has no dropout."""
+    if critic.dropout_rate > 0.0:
+        return critic.apply(params, obs, action, deterministic=False, rngs={"dropout": key})
+    return critic.apply(params, obs, action)
 
 
 class CriticEnsemble(nn.Module):
-    """N independent critics in one module: params carry a leading axis N; output (batch, N, n_outputs)."""
+    """N independent critics in one module: params carry a leading axis N; output (batch, N, n_outputs).
+
+    With `dropout_rate` > 0 (DroQ) a call with `deterministic=False` needs a "dropout" PRNG key
+    (`rngs={"dropout": key}`); every critic, row and unit draws its own mask. The default call is
+    deterministic, the networks without dropout."""
 
     n_critics: int
     n_outputs: int
     hidden: Sequence[int]
     layer_norm: bool = False
     compute_dtype: str = "float32"
+    dropout_rate: float = 0.0
 
     @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, action: jax.Array, deterministic: bool = True) -> jax.Array:
         stacked = nn.vmap(
             Critic,
             variable_axes={"params": 0},
-            split_rngs={"params": True},
+            split_rngs={"params": True, "dropout": True},
             in_axes=None,
             out_axes=-2,  # (..., N, n_outputs)
             axis_size=self.n_critics,
         )
-        return stacked(self.n_outputs, self.hidden, self.layer_norm, self.compute_dtype, name="critics")(obs, action)
+        return stacked(self.n_outputs, self.hidden, self.layer_norm, self.compute_dtype, self.dropout_rate,
+                       deterministic, name="critics")(obs, action)

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from tqc_jax import losses
 from tqc_jax.agent import Agent, AgentState, HParams, Transition, default_hparams, make_agent
 from tqc_jax.config import SACConfig
-from tqc_jax.networks import Actor, CriticEnsemble, sample_tanh_gaussian
+from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, sample_tanh_gaussian
 
 SACState = AgentState
 
@@ -17,17 +17,22 @@ def make_sac(cfg: SACConfig, obs_size: int, action_size: int) -> Agent:
     if not isinstance(cfg, SACConfig):
         raise TypeError(f"make_sac needs a SACConfig, got {type(cfg).__name__}")
     actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype)
-    critic = CriticEnsemble(cfg.n_critics, 1, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype)
+    critic = CriticEnsemble(cfg.n_critics, 1, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype,
+                            cfg.critic_dropout)
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Σ_n ½ E[(Q_n(s, a) − y)²], y = r + γ·discount·(min_n Q̄_n(s', a') − α log π(a'|s'))."""
+        if cfg.critic_dropout > 0.0:  # the key's split only with dropout: without, the same stream as before
+            key, target_dropout, dropout = jax.random.split(key, 3)
+        else:
+            target_dropout = dropout = None
         mean, log_std = actor.apply(actor_params, batch.next_obs)
         next_action, next_log_prob = sample_tanh_gaussian(mean, log_std, key)
-        next_q = jnp.min(critic.apply(target_critic_params, batch.next_obs, next_action), axis=1)  # (B, 1)
+        next_q = jnp.min(apply_critic(critic, target_critic_params, batch.next_obs, next_action, target_dropout), axis=1)
         targets = jax.lax.stop_gradient(
             losses.soft_td_target(batch.reward, batch.discount, hp.gamma, next_q, alpha, next_log_prob)
         )[:, 0]  # (B,)
-        q_values = critic.apply(critic_params, batch.obs, batch.action)[..., 0]  # (B, N)
+        q_values = apply_critic(critic, critic_params, batch.obs, batch.action, dropout)[..., 0]  # (B, N)
         loss = losses.mse_critic_loss(q_values, targets)
         return loss, {"mean_q": jnp.mean(q_values), "mean_target": jnp.mean(targets)}
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from tqc_jax import losses
 from tqc_jax.agent import Agent, HParams, Transition, default_hparams, make_agent
 from tqc_jax.config import TQCConfig
-from tqc_jax.networks import Actor, CriticEnsemble, sample_tanh_gaussian
+from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, sample_tanh_gaussian
 
 
 def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
@@ -21,18 +21,23 @@ def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
         raise TypeError(f"make_tqc needs a TQCConfig, got {type(cfg).__name__}")
     n_critics, n_quantiles = cfg.n_critics, cfg.n_quantiles
     actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype)
-    critic = CriticEnsemble(n_critics, n_quantiles, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype)
+    critic = CriticEnsemble(n_critics, n_quantiles, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype,
+                            cfg.critic_dropout)
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Quantile Huber loss of every critic against the truncated pooled target atoms."""
+        if cfg.critic_dropout > 0.0:  # the key's split only with dropout: without, the same stream as before
+            key, target_dropout, dropout = jax.random.split(key, 3)
+        else:
+            target_dropout = dropout = None
         mean, log_std = actor.apply(actor_params, batch.next_obs)
         next_action, next_log_prob = sample_tanh_gaussian(mean, log_std, key)
-        next_atoms = critic.apply(target_critic_params, batch.next_obs, next_action)  # (B, N, M)
+        next_atoms = apply_critic(critic, target_critic_params, batch.next_obs, next_action, target_dropout)  # (B, N, M)
         truncation = losses.truncate_pooled_atoms(next_atoms, hp.n_dropped_per_critic)  # atoms (B, N·M)
         targets = jax.lax.stop_gradient(
             losses.soft_td_target(batch.reward, batch.discount, hp.gamma, truncation.atoms, alpha, next_log_prob)
         )  # (B, N·M), only the first kN of each row count
-        atoms = critic.apply(critic_params, batch.obs, batch.action)  # (B, N, M)
+        atoms = apply_critic(critic, critic_params, batch.obs, batch.action, dropout)  # (B, N, M)
         loss = losses.quantile_huber_loss(atoms, targets, cfg.huber_kappa, truncation.mask)
         metrics = {
             "mean_q": jnp.mean(atoms),

@@ -4,6 +4,7 @@ n_critics: 2
 critic_hidden: [256, 256]
 actor_hidden: [256, 256]
 critic_layer_norm: false
+critic_dropout: 0.0  # DroQ's dropout in the critics (0.01 there; Dense -> Dropout -> LayerNorm -> ReLU)
 gamma: 0.99
 tau: 0.005
 actor_lr: 3.0e-4
