@@ -569,6 +569,35 @@ def test_gif_frame_times_play_at_real_speed(fps, every):
     assert max(durations) - min(durations) <= 10
 
 
+def test_an_mp4_writer_that_cannot_encode_falls_back_to_a_gif(tmp_path, monkeypatch):
+    """imageio's writer may open and fail only on its first frame (an ffmpeg plugin without its binary): the
+    partial mp4 goes and the episode is a GIF, every frame in it."""
+    import types
+
+    from PIL import Image
+
+    from tqc_jax.evaluate import _save_frames
+
+    class Broken:
+        def append_data(self, frame):
+            raise RuntimeError("no ffmpeg binary")
+
+        def close(self):
+            pass
+
+    def get_writer(path, fps):
+        Path(path).write_bytes(b"partial")
+        return Broken()
+
+    v2 = types.SimpleNamespace(get_writer=get_writer)
+    monkeypatch.setitem(sys.modules, "imageio", types.SimpleNamespace(v2=v2))
+    monkeypatch.setitem(sys.modules, "imageio.v2", v2)
+    frames = [np.full((40, 60, 3), 40 * i, np.uint8) for i in range(5)]
+    path = _save_frames(iter(frames), 30, tmp_path)
+    assert path == str(tmp_path / "render.gif") and sorted(p.name for p in tmp_path.iterdir()) == ["render.gif"]
+    assert Image.open(path).n_frames == 5
+
+
 def test_num_seeds_is_validated_and_host_only(tmp_path):
     from tqc_jax.host_loop import HostConfig
 

@@ -800,6 +800,35 @@ def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_orde
     assert [(r["env_steps"], r.get("eval_return_mean")) for r in rows] == [("5", "9.0"), ("6", "")]
 
 
+def test_too_many_background_evaluations_wait_for_the_oldest_only(tmp_path):
+    """Past `max_pending` queued evaluations the loop waits for the oldest, not for all of them."""
+    import threading
+
+    from tqc_jax.run import _MetricsLog
+    from tqc_jax.train import BackgroundEvaluator
+
+    gates = [threading.Event(), threading.Event()]
+
+    def held(which):
+        gates[int(which)].wait(30)
+        return which
+
+    def evaluate_actor(w, stats, key):
+        return {"eval_return_mean": jax.pure_callback(held, jax.ShapeDtypeStruct((), jnp.float32), stats)}
+
+    log = _MetricsLog(tmp_path / "metrics.csv", None, BackgroundEvaluator(evaluate_actor, jax.devices("cpu")[0]),
+                      max_pending=1)
+    agent = SimpleAgent(jnp.zeros(2))
+    log.add({"env_steps": 1}, (agent, jnp.float32(0), jax.random.key(0)))
+    threading.Timer(0.3, gates[0].set).start()
+    log.add({"env_steps": 2}, (agent, jnp.float32(1), jax.random.key(0)))  # two queued: waits for the first
+    assert [r["env_steps"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["1"]
+    assert [r["env_steps"] for r, _ in log.pending] == [2]
+    gates[1].set()
+    log.flush(wait=True)
+    assert [r["eval_return_mean"] for r in csv.DictReader((tmp_path / "metrics.csv").open())] == ["0.0", "1.0"]
+
+
 def test_a_failed_background_evaluation_stops_the_run_without_losing_a_row(tmp_path):
     """The evaluation's error reaches the loop at its next row, naming the step, once that row is written
     without it; the rows after it are still written and TensorBoard is closed on the way out."""

@@ -146,16 +146,17 @@ def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_ma
     since a GIF is built in memory)."""
     frames = iter(frames)
     first = np.asarray(next(frames))
+    path = run_dir / "render.mp4"
     try:
         import imageio.v2 as imageio
 
-        path = run_dir / "render.mp4"
         writer = imageio.get_writer(path, fps=fps)
-    except Exception:  # imageio or its ffmpeg plugin missing: an animated GIF needs only Pillow
+        writer.append_data(first)  # a writer whose encoder is missing fails here, before any frame is lost
+    except Exception:  # imageio, its ffmpeg plugin or the binary missing: an animated GIF needs only Pillow
         writer = None
+        path.unlink(missing_ok=True)
     if writer is not None:
         with writer:
-            writer.append_data(first)
             for frame in frames:
                 writer.append_data(np.asarray(frame))
         return str(path)

@@ -400,7 +400,7 @@ class _MetricsLog:
     ready: the files are the same as if training had waited for the compile, and only the writing is later.
     With a `BackgroundEvaluator` (eval_device=cpu) every evaluation is submitted at once and runs beside
     training; a row is written once its evaluation (and every earlier row's) has come back.
-    More than `max_pending` waiting evaluations, or `wait=True` (the last row), wait for them.
+    More than `max_pending` waiting evaluations wait for the oldest ones; `wait=True` (the last row) for all.
     """
 
     def __init__(self, csv_path: Path, writer: Any, evaluate: Callable, max_pending: int = 8):
@@ -417,8 +417,9 @@ class _MetricsLog:
             # copied: the next iteration donates the state these arrays belong to
             evaluation = jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, evaluation)
         self.pending.append((row, evaluation))
-        waiting = sum(e is not None for _, e in self.pending)
-        self.flush(wait=wait or waiting > self.max_pending)
+        while sum(e is not None for _, e in self.pending) > self.max_pending:
+            self._write_head(wait=True)  # the oldest only: the loop waits for as few evaluations as it can
+        self.flush(wait=wait)
 
     def _done(self, evaluation: Any) -> bool:
         if isinstance(evaluation, Future):
@@ -437,35 +438,40 @@ class _MetricsLog:
             for _, evaluation in self.pending:
                 if isinstance(evaluation, Future):
                     evaluation.cancel()  # False, and nothing changes, for one running or done
-        while self.pending:
-            row, evaluation = self.pending[0]
-            done = self._done(evaluation)
-            if not (done or wait or final):
-                return
-            failure = None
-            if isinstance(evaluation, Future):
-                if not evaluation.cancelled():  # done, or running (then waited for), or waited for with `wait`
-                    try:
-                        row.update(evaluation.result())
-                        self.last_eval = row["eval_return_mean"]
-                    except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
-                        failure = e
-            elif evaluation is not None and (done or wait):
-                row.update(_scalars(self.evaluate(*evaluation)))
-                self.last_eval = row["eval_return_mean"]
-            self.pending.pop(0)
-            _append_csv(self.csv_path, row)
-            if self.writer is not None:
-                for k, v in row.items():
-                    if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
-                        self.writer.add_scalar(k, v, row["env_steps"])
-                self.writer.flush()
-            if failure is not None:
-                if not final:
-                    raise RuntimeError(f"the evaluation at env step {row['env_steps']:,} failed on "
-                                       f"eval_device=cpu: {type(failure).__name__}: {failure}") from failure
-                print(f"warning: the evaluation at env step {row['env_steps']:,} failed "
-                      f"({type(failure).__name__}: {failure}); its row is written without it", file=sys.stderr)
+        while self.pending and self._write_head(wait, final):
+            pass
+
+    def _write_head(self, wait: bool = False, final: bool = False) -> bool:
+        """Write the first queued row as `flush` would; False where it must wait and may not."""
+        row, evaluation = self.pending[0]
+        done = self._done(evaluation)
+        if not (done or wait or final):
+            return False
+        failure = None
+        if isinstance(evaluation, Future):
+            if not evaluation.cancelled():  # done, or running (then waited for), or waited for with `wait`
+                try:
+                    row.update(evaluation.result())
+                    self.last_eval = row["eval_return_mean"]
+                except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
+                    failure = e
+        elif evaluation is not None and (done or wait):
+            row.update(_scalars(self.evaluate(*evaluation)))
+            self.last_eval = row["eval_return_mean"]
+        self.pending.pop(0)
+        _append_csv(self.csv_path, row)
+        if self.writer is not None:
+            for k, v in row.items():
+                if math.isfinite(v):  # episode_return is NaN in iterations where no episode ended
+                    self.writer.add_scalar(k, v, row["env_steps"])
+            self.writer.flush()
+        if failure is not None:
+            if not final:
+                raise RuntimeError(f"the evaluation at env step {row['env_steps']:,} failed on "
+                                   f"eval_device=cpu: {type(failure).__name__}: {failure}") from failure
+            print(f"warning: the evaluation at env step {row['env_steps']:,} failed "
+                  f"({type(failure).__name__}: {failure}); its row is written without it", file=sys.stderr)
+        return True
 
     def close(self) -> None:
         """Write what is queued (see `flush(final=True)`) and close TensorBoard, also where a row cannot be written."""
