@@ -122,6 +122,15 @@ def apply_critic(critic: "CriticEnsemble", params, obs: jax.Array, action: jax.A
     return critic.apply(params, obs, action)
 
 
+def critic_loss_keys(critic: "CriticEnsemble", key: jax.Array) -> tuple[jax.Array, jax.Array | None, jax.Array | None]:
+    """A critic loss's key as (its own key, the target critic's dropout key, the critic's): split in three only
+    where the critic has dropout, so without it the loss draws exactly what it drew before dropout existed."""
+    if critic.dropout_rate > 0.0:
+        key, target_key, online_key = jax.random.split(key, 3)
+        return key, target_key, online_key
+    return key, None, None
+
+
 class CriticEnsemble(nn.Module):
     """N independent critics in one module: params carry a leading axis N; output (batch, N, n_outputs).
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from tqc_jax import losses
 from tqc_jax.agent import Agent, AgentState, HParams, Transition, default_hparams, make_agent
 from tqc_jax.config import SACConfig
-from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, sample_tanh_gaussian
+from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, critic_loss_keys, sample_tanh_gaussian
 
 SACState = AgentState
 
@@ -22,10 +22,7 @@ def make_sac(cfg: SACConfig, obs_size: int, action_size: int) -> Agent:
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Σ_n ½ E[(Q_n(s, a) − y)²], y = r + γ·discount·(min_n Q̄_n(s', a') − α log π(a'|s'))."""
-        if cfg.critic_dropout > 0.0:  # the key's split only with dropout: without, the same stream as before
-            key, target_dropout, dropout = jax.random.split(key, 3)
-        else:
-            target_dropout = dropout = None
+        key, target_dropout, dropout = critic_loss_keys(critic, key)
         mean, log_std = actor.apply(actor_params, batch.next_obs)
         next_action, next_log_prob = sample_tanh_gaussian(mean, log_std, key)
         next_q = jnp.min(apply_critic(critic, target_critic_params, batch.next_obs, next_action, target_dropout), axis=1)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from tqc_jax import losses
 from tqc_jax.agent import Agent, HParams, Transition, default_hparams, make_agent
 from tqc_jax.config import TQCConfig
-from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, sample_tanh_gaussian
+from tqc_jax.networks import Actor, CriticEnsemble, apply_critic, critic_loss_keys, sample_tanh_gaussian
 
 
 def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
@@ -26,10 +26,7 @@ def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Quantile Huber loss of every critic against the truncated pooled target atoms."""
-        if cfg.critic_dropout > 0.0:  # the key's split only with dropout: without, the same stream as before
-            key, target_dropout, dropout = jax.random.split(key, 3)
-        else:
-            target_dropout = dropout = None
+        key, target_dropout, dropout = critic_loss_keys(critic, key)
         mean, log_std = actor.apply(actor_params, batch.next_obs)
         next_action, next_log_prob = sample_tanh_gaussian(mean, log_std, key)
         next_atoms = apply_critic(critic, target_critic_params, batch.next_obs, next_action, target_dropout)  # (B, N, M)
