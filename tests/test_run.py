@@ -756,9 +756,10 @@ def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_orde
     from tqc_jax.run import _MetricsLog
     from tqc_jax.train import BackgroundEvaluator
 
-    gate = threading.Event()
+    gate, entered = threading.Event(), threading.Event()
 
     def held(x):  # the evaluation's program waits here until the test lets it go
+        entered.set()
         gate.wait(30)
         return x
 
@@ -786,9 +787,11 @@ def test_background_evaluations_run_beside_the_loop_and_are_written_in_step_orde
     # on the way out (an interrupt, a fault): the evaluation running is waited for (the process would wait for
     # its thread anyway) and written; one still queued behind it is cancelled, its training row kept without it
     gate.clear()
+    entered.clear()
     out = _MetricsLog(tmp_path / "out.csv", None, evaluator)
     out.add({"env_steps": 5}, (SimpleAgent(w), jnp.float32(0), key))
     out.add({"env_steps": 6}, (SimpleAgent(w), jnp.float32(1), key))
+    assert entered.wait(30)  # step 5's evaluation is running (step 6's queued behind it in the one thread)
     closing = threading.Thread(target=out.close)
     closing.start()
     closing.join(0.5)
