@@ -146,13 +146,18 @@ def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_ma
     since a GIF is built in memory)."""
     frames = iter(frames)
     first = np.asarray(next(frames))
-    path = run_dir / "render.mp4"
+    path, writer = run_dir / "render.mp4", None
     try:
         import imageio.v2 as imageio
 
         writer = imageio.get_writer(path, fps=fps)
         writer.append_data(first)  # a writer whose encoder is missing fails here, before any frame is lost
     except Exception:  # imageio, its ffmpeg plugin or the binary missing: an animated GIF needs only Pillow
+        if writer is not None:  # opened, then failed: its file handle and process go before its file
+            try:
+                writer.close()
+            except Exception:  # noqa: BLE001 - a writer that could not encode may not close cleanly either
+                pass
         writer = None
         path.unlink(missing_ok=True)
     if writer is not None:
