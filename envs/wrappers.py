@@ -159,6 +159,14 @@ class AutoResetWrapper(Wrapper):
         return state.replace(info=dict(state.info, final_obs=state.obs,
                                        reset_key=jax.random.split(rng, self.num_envs)))
 
+    def first_state_each(self, keys: jax.Array):
+        """`first_state` with a key per env, (num_envs,): env i's initial state and `reset_key` come from `keys[i]`
+        alone, so a group of envs drawn from their own keys starts as they do among any others (the sharded
+        evaluation's shards start as those envs of one whole evaluation)."""
+        keys = jax.vmap(jax.random.split)(keys)  # (num_envs, 2)
+        state = self.env.reset_each(keys[:, 0])
+        return state.replace(info=dict(state.info, final_obs=state.obs, reset_key=keys[:, 1]))
+
     def reset(self, rng: jax.Array):
         state = self.first_state(rng)
         if self.reset_mode == "pool":
@@ -209,6 +217,10 @@ class NoAutoReset(Wrapper):
 
     def reset(self, rng: jax.Array):
         return self.env.first_state(rng)
+
+    def reset_each(self, keys: jax.Array):
+        """Each env from its own key, (num_envs,): `AutoResetWrapper.first_state_each`."""
+        return self.env.first_state_each(keys)
 
     def step(self, state, action: jax.Array):
         stepped = self.env.env.step(state.replace(info=_inner_info(state.info)), action)

@@ -643,11 +643,8 @@ def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_traini
         assert float(r["eval_s"]) > 0 and "eval_s" not in e
     from tqc_jax.evaluate import evaluate
 
-    from tqc_jax.run import usable_cpus
-    from tqc_jax.train import auto_eval_shards
-
     saved = OmegaConf.load(background / "config.yaml")
-    assert saved.eval_shards == auto_eval_shards(4, usable_cpus())  # auto pinned: a resume elsewhere keeps it
+    assert saved.eval_shards == "auto"  # left as it was: the episodes do not depend on the shards auto picks
     saved.eval_shards = 2  # as a run saved with 2 shards of its 4 eval envs
     OmegaConf.save(saved, background / "config.yaml")
     # 3 episodes: the run's shards are not imposed on them; evaluated in line, as the in-line run's same policy
@@ -663,10 +660,10 @@ def test_eval_device_cpu_writes_the_same_evaluations_from_a_thread_beside_traini
                                              f"run_dir={tmp_path / 'gym'}"]))
 
 
-def test_sharded_cpu_evaluation_is_its_shards_evaluated_in_line_and_pooled(tmp_path):
-    """eval_shards=2 of eval_envs=4: two shards of 2 envs, shard i reset from fold_in(key, i). Reference: the in-line
-    evaluate of a 2-env eval env at those keys; with 2 envs a shard's min and max are its two returns, so NumPy pools
-    the 4 returns and lengths itself."""
+def test_sharded_cpu_evaluation_draws_the_in_line_episodes_for_every_shard_count(tmp_path):
+    """eval_envs=4 on the CPU in 1, 2 and 4 shards: eval env j starts from fold_in(key, j) however the envs are split,
+    so every shard count gives the in-line evaluation with the same key. Reference: with 4 shards of one env each,
+    a shard's min, max and mean are that env's return (length), and NumPy pools the 4 itself."""
     from tqc_jax.run import build
     from tqc_jax.train import auto_eval_shards
 
@@ -674,23 +671,30 @@ def test_sharded_cpu_evaluation_is_its_shards_evaluated_in_line_and_pooled(tmp_p
         cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "r", "compilation_cache=null", *extra), resolve=True)
         return build(cfg)[0]
 
-    sharded = trainer_of("eval_device=cpu", "eval_shards=2")
-    inline = trainer_of("eval_envs=2")
-    assert sharded.evaluate.shards == 2 and sharded.evaluate.threads == 2
+    inline = trainer_of()
+    sharded = {k: trainer_of("eval_device=cpu", f"eval_shards={k}") for k in (1, 2, 4)}
+    assert sharded[2].evaluate.shards == 2 and sharded[2].evaluate.threads == 2
     state = inline.init(jax.random.key(0))
     state = state._replace(obs_stats=state.obs_stats._replace(mean=state.obs_stats.mean + 0.3))  # used, not trivial
     key = jax.random.key(5)
-    got = sharded.evaluate(state.agent, state.obs_stats, key)
-    parts = [jax.device_get(inline.evaluate(state.agent, state.obs_stats, jax.random.fold_in(key, i))) for i in (0, 1)]
+    args = jax.device_put((state.agent.actor_params, state.obs_stats, key), jax.devices("cpu")[0])
+    one_env = [sharded[4].evaluate._shard(*args, i) for i in range(4)]
+    for part in one_env:
+        assert part["eval_return_min"] == part["eval_return_max"] == pytest.approx(part["eval_return_mean"])
+        assert part["eval_return_std"] == pytest.approx(0.0, abs=1e-5)
+    ref = jax.device_get(inline.evaluate(state.agent, state.obs_stats, key))
     for name in ("eval_return", "eval_length"):
-        values = np.array([float(p[f"{name}_{m}"]) for p in parts for m in ("min", "max")])
-        for p in parts:  # two envs: the mean and std are those of the min and the max
-            np.testing.assert_allclose([float(p[f"{name}_mean"]), float(p[f"{name}_std"])],
-                                       [values[:2].mean() if p is parts[0] else values[2:].mean(),
-                                        values[:2].std() if p is parts[0] else values[2:].std()], rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose([got[f"{name}_{m}"] for m in ("mean", "std", "min", "max")],
-                                   [values.mean(), values.std(), values.min(), values.max()], rtol=1e-5, atol=1e-4)
-    assert got["eval_s"] > 0
+        values = np.array([p[f"{name}_mean"] for p in one_env])
+        if name == "eval_return":
+            assert len(set(values.round(4))) == 4, values  # four envs, four initial states: the keys differ
+        expected = [values.mean(), values.std(), values.min(), values.max()]
+        np.testing.assert_allclose([float(ref[f"{name}_{m}"]) for m in ("mean", "std", "min", "max")], expected,
+                                   rtol=1e-5, atol=1e-4)
+        for k, trainer in sharded.items():
+            got = trainer.evaluate(state.agent, state.obs_stats, key)
+            np.testing.assert_allclose([got[f"{name}_{m}"] for m in ("mean", "std", "min", "max")], expected,
+                                       rtol=1e-5, atol=1e-4, err_msg=f"eval_shards={k}")
+            assert got["eval_s"] > 0
     for bad, message in (("eval_shards=3", r"eval_shards=3 is invalid: must be auto or a positive divisor of eval_envs=4"),
                          ("eval_shards=0", r"eval_shards=0 is invalid"),):
         with pytest.raises(ValueError, match=message):

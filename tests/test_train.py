@@ -196,6 +196,14 @@ class Lifetime:
                              done=(t >= state.obs[1]).astype(jnp.float32))
 
 
+def eval_lifetimes(key, n, auto_reset=True):
+    """The lifetimes evaluation's envs draw: env j resets from fold_in(key, j) (for an auto-reset env, the first
+    half of its split, the second being the env's auto-reset key), as `make_trainer`'s evaluate documents."""
+    keys = [jax.random.fold_in(key, j) for j in range(n)]
+    keys = [jax.random.split(k)[0] for k in keys] if auto_reset else keys
+    return np.array([float(Lifetime().reset(k).obs[1]) for k in keys])
+
+
 def test_evaluation_statistics_are_those_of_each_envs_first_episode():
     n, limit = 64, 6  # lifetimes above 6 end at the time limit instead
     env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Lifetime(), episode_length=limit), n))
@@ -204,7 +212,7 @@ def test_evaluation_statistics_are_those_of_each_envs_first_episode():
     trainer = make_trainer(env, env, agent, cfg, eval_episode_length=limit)
     state = trainer.init(jax.random.key(0))
     key = jax.random.key(5)
-    expected = np.minimum(np.asarray(env.reset(key).obs[:, 1]), limit)  # return = length = min(L, limit)
+    expected = np.minimum(eval_lifetimes(key, n), limit)  # return = length = min(L, limit)
     assert expected.min() < limit and (expected == limit).any()
     out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
     assert float(out["eval_return_mean"]) == pytest.approx(expected.mean())
@@ -235,7 +243,7 @@ def test_evaluation_stops_early_and_ignores_what_follows_each_first_episode(earl
     trainer = make_trainer(env, env, agent, cfg, eval_episode_length=1000, eval_early_exit=early_exit)
     state = trainer.init(jax.random.key(0))
     key = jax.random.key(6)
-    expected = np.asarray(env.reset(key).obs[:, 1])
+    expected = eval_lifetimes(key, n, auto_reset=False)
     LongLived.calls = 0
     out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
     jax.effects_barrier()
@@ -331,7 +339,7 @@ def test_evaluation_of_an_auto_reset_env_compiles_no_reset(reset):
     trainer = make_trainer(env, env, agent, cfg, eval_episode_length=limit)
     state = trainer.init(jax.random.key(0))
     key = jax.random.key(7)
-    expected = np.minimum(np.asarray(env.reset(key).obs[:, 1]), limit)  # the auto-reset env's own first episodes
+    expected = np.minimum(eval_lifetimes(key, n), limit)  # each env's first episode
     CountingLifetime.resets = 0
     out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
     assert CountingLifetime.resets == 1  # traced once: the initial reset (the auto-reset's step would add one)

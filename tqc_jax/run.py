@@ -276,10 +276,6 @@ def run(cfg: Any) -> Path:
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
-    if cfg.get("eval_device") is not None and cfg.get("eval_shards", "auto") == "auto":
-        # pinned (config.yaml keeps it): the episodes an evaluation draws follow its shard count, so a resume on a
-        # host with other cores evaluates the same ones
-        cfg["eval_shards"] = eval_placement(cfg["eval_device"], "auto", cfg.get("eval_envs", 16))[1]
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
     run_dir = Path(resume or cfg.get("run_dir") or
@@ -750,8 +746,8 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
 
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
-    # evaluated in line, on the default device: a background evaluation's episodes follow its shard count, which
-    # follows the host's cores, and the same run, checkpoint and seed must give the same numbers on every machine
+    # evaluated in line, on the default device: nothing trains beside it, and the episodes are the same either way
+    # (an evaluation's episodes do not depend on its shards, `train.make_trainer`'s evaluate_actor)
     for key, default in (("eval_device", None), ("eval_shards", "auto")):
         if key in cfg:
             cfg[key] = default

@@ -318,14 +318,23 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
     def evaluate(agent_state: AgentState, stats: RunningStats, key: jax.Array) -> dict:
         return evaluate_actor(agent_state.actor_params, stats, key)
 
-    def evaluate_actor(actor_params: Any, stats: RunningStats, key: jax.Array) -> dict:
+    def evaluate_actor(actor_params: Any, stats: RunningStats, key: jax.Array, shard: Any = 0) -> dict:
         """Deterministic policy on `eval_env` for one episode per eval env: return and length stats.
+        Where the env resets each env from its own key (`reset_each`: every `envs.make` env), eval env j of
+        `shard` (an int32 scalar; with n envs, env shard * n + j of the whole evaluation) starts from
+        `fold_in(key, shard * n + j)`: an evaluation split into shards draws the episodes of the one in line with
+        the same key, whatever the number of shards. An env without `reset_each` is reset from `key`.
         With `eval_early_exit`, stepping stops once every eval env has ended its first episode (early
         policies that fall at once cost a few steps, not `eval_episode_length`); the stop is checked
         every `chunk` steps, so a GPU reads the predicate back once a chunk, not once a step.
         An auto-reset `eval_env` is stepped without its resets (`without_autoreset`): only first
         episodes count, and the env's `reset` left out of the loop is compile time saved."""
-        env_state = stepper.reset(key)
+        if hasattr(type(stepper), "reset_each"):
+            n = stepper.num_envs
+            env_state = stepper.reset_each(jax.vmap(lambda i: jax.random.fold_in(key, i))(
+                shard * n + jnp.arange(n, dtype=jnp.int32)))
+        else:
+            env_state = stepper.reset(key)
         n = env_state.obs.shape[0]
 
         def step(carry, _):
@@ -458,13 +467,14 @@ class BackgroundEvaluator:
     episodes run there while the accelerator trains on. Evaluations run one at a time, in the order submitted.
 
     `shards` > 1: `evaluate_actor` steps one shard of the eval envs (built with eval_envs / shards envs), and an
-    evaluation is `shards` calls of it, shard i reset from `fold_in(key, i)`, run in up to `threads` threads at
-    once (default: all); their statistics combine exactly into those of all the envs (equal shards: the mean of the
-    means, the variance from the means of squares, the min of the mins). XLA runs one CPU program on about one
+    evaluation is `shards` calls of it with the same key, shard i's envs those of `evaluate_actor(..., shard=i)`,
+    run in up to `threads` threads at once (default: all); their statistics combine exactly into those of all the
+    envs (equal shards: the mean of the means, the variance from the means of squares, the min of the mins), so
+    the result is the in-line `evaluate`'s with the same key (up to float rounding), whatever `shards` is. XLA runs one CPU program on about one
     core, so the threads are what use the host's cores: ant's 128 eval envs (2x256 actor) took 37-43 ms a step as
     one call on 2 cores, 19-21 ms as 2 shards of 64 in 2 threads, 16-29 ms as 8 of 16 in 2 threads (47-74 ms as those
-    8 one after the other; benchmarks/results/2026-12-18_cpu_session23_eval_shards). With one shard the key is used
-    as it is, and the result is the in-line `evaluate`'s.
+    8 one after the other; benchmarks/results/2026-12-18_cpu_session23_eval_shards). With one shard `evaluate_actor`
+    is called with three arguments, (actor_params, stats, key).
 
     `submit(agent_state, stats, key)` returns a Future of the metrics (floats, plus `eval_s`: the seconds the
     evaluation itself took there); calling the object evaluates and waits. Its program is compiled for `device`
@@ -487,7 +497,8 @@ class BackgroundEvaluator:
             self.device)), tree)
 
     def lower(self, agent_state: AgentState, stats: RunningStats, key: jax.Array) -> Any:
-        return self.jitted.lower(*self._on_device((agent_state.actor_params, stats, key)))
+        args = (agent_state.actor_params, stats, key) + ((jnp.zeros((), jnp.int32),) if self.shards > 1 else ())
+        return self.jitted.lower(*self._on_device(args))
 
     def set_compiled(self, compiled: Any) -> None:
         """`compiled`: the program `lower(...).compile()` gives, or a Future of it."""
@@ -503,8 +514,11 @@ class BackgroundEvaluator:
                                                     may_alias=False))
         return self._pool.submit(self._run, args)
 
-    def _shard(self, actor_params: Any, stats: RunningStats, key: jax.Array) -> dict[str, float]:
-        return {k: float(v) for k, v in jax.device_get(self.program(actor_params, stats, key)).items()}
+    def _shard(self, actor_params: Any, stats: RunningStats, key: jax.Array, shard: int | None = None
+               ) -> dict[str, float]:
+        """One call of the program: the whole evaluation (`shard` None, one shard) or shard `shard`'s envs."""
+        extra = () if shard is None else (jax.device_put(np.int32(shard), self.device),)
+        return {k: float(v) for k, v in jax.device_get(self.program(actor_params, stats, key, *extra)).items()}
 
     def _run(self, args: tuple) -> dict[str, float]:
         t = time.perf_counter()
@@ -512,11 +526,11 @@ class BackgroundEvaluator:
         if self.shards == 1:
             out = self._shard(actor_params, stats, key)
         else:
-            keys = [jax.random.fold_in(key, i) for i in range(self.shards)]
+            shards = range(self.shards)
             if self._shard_pool is None:
-                parts = [self._shard(actor_params, stats, k) for k in keys]
+                parts = [self._shard(actor_params, stats, key, i) for i in shards]
             else:
-                parts = list(self._shard_pool.map(lambda k: self._shard(actor_params, stats, k), keys))
+                parts = list(self._shard_pool.map(lambda i: self._shard(actor_params, stats, key, i), shards))
             out = combine_eval_stats(parts)
         return dict(out, eval_s=time.perf_counter() - t)
 
