@@ -470,11 +470,11 @@ class BackgroundEvaluator:
     evaluation is `shards` calls of it with the same key, shard i's envs those of `evaluate_actor(..., shard=i)`,
     run in up to `threads` threads at once (default: all); their statistics combine exactly into those of all the
     envs (equal shards: the mean of the means, the variance from the means of squares, the min of the mins), so
-    the result is the in-line `evaluate`'s with the same key (up to float rounding), whatever `shards` is. XLA runs one CPU program on about one
-    core, so the threads are what use the host's cores: ant's 128 eval envs (2x256 actor) took 37-43 ms a step as
-    one call on 2 cores, 19-21 ms as 2 shards of 64 in 2 threads, 16-29 ms as 8 of 16 in 2 threads (47-74 ms as those
-    8 one after the other; benchmarks/results/2026-12-18_cpu_session23_eval_shards). With one shard `evaluate_actor`
-    is called with three arguments, (actor_params, stats, key).
+    the result is the in-line `evaluate`'s with the same key (up to float rounding), whatever `shards` is. XLA runs
+    one CPU program on about one core, so the threads are what use the host's cores: ant's 128 eval envs (2x256
+    actor) took 37-43 ms a step as one call on 2 cores, 19-21 ms as 2 shards of 64 in 2 threads, 16-29 ms as 8 of 16
+    in 2 threads (47-74 ms as those 8 one after the other; benchmarks/results/2026-12-18_cpu_session23_eval_shards).
+    With one shard `evaluate_actor` is called with three arguments, (actor_params, stats, key).
 
     `submit(agent_state, stats, key)` returns a Future of the metrics (floats, plus `eval_s`: the seconds the
     evaluation itself took there); calling the object evaluates and waits. Its program is compiled for `device`
