@@ -41,14 +41,19 @@ def host_names() -> list[str]:
     return ["gym", *sorted(GYM_PRESETS)]
 
 
+def check_name(name: Any) -> None:
+    """Refuse a name that is neither an on-device env nor a gymnasium one, listing both."""
+    if not isinstance(name, str) or (name not in _REGISTRY and not is_gym(name)):
+        raise ValueError(f"env={name!r} is unknown: valid names are {', '.join(names())}; "
+                         f"gymnasium (host) envs: {', '.join(host_names())}")
+
+
 def make_single(name: str, backend: str | None = None, **kwargs: Any):
     """The raw, unbatched environment (no time limit, no reset)."""
     if is_gym(name):
         raise ValueError(f"env={name!r} is a gymnasium env: it runs on the host (envs.gym_envs.make_gym, "
                          f"tqc_jax.host_loop), not as a JAX env")
-    if name not in _REGISTRY:
-        raise ValueError(f"env={name!r} is unknown: valid names are {', '.join(names())}; "
-                         f"gymnasium (host) envs: {', '.join(host_names())}")
+    check_name(name)
     return _REGISTRY[name](backend=backend, **kwargs)
 
 
@@ -61,5 +66,5 @@ def make(name: str, num_envs: int, episode_length: int = 1000, backend: str | No
     return AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat), num_envs), reset=reset)
 
 
-__all__ = ["BRAX_BACKENDS", "BRAX_ENVS", "Env", "EnvState", "dm_control_suite_tasks", "host_names", "make",
-           "make_gym", "make_single", "names"]
+__all__ = ["BRAX_BACKENDS", "BRAX_ENVS", "Env", "EnvState", "check_name", "dm_control_suite_tasks", "host_names",
+           "make", "make_gym", "make_single", "names"]

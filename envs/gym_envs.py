@@ -111,8 +111,14 @@ class GymVectorEnv:
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
         mode = gym.vector.AutoresetMode.NEXT_STEP
-        self.env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization,
-                                vector_kwargs={"autoreset_mode": mode}, **kwargs)
+        try:
+            self.env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization,
+                                    vector_kwargs={"autoreset_mode": mode}, **kwargs)
+        except TypeError as err:  # an `env.` option the simulator's constructor does not take
+            if not make_kwargs or "argument" not in str(err):
+                raise
+            raise ValueError(f"env options {sorted(make_kwargs)} are not all settings of env.id={env_id!r} (they are "
+                             f"passed to gymnasium.make): {err}") from err
         space = self.env.single_action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"env.id={env_id!r} has action space {space}: TQC needs a 1-D continuous Box")

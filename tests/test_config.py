@@ -24,6 +24,7 @@ BAD_TQC = [
     ("gamma", -0.1),
     ("tau", 1.5),
     ("tau", -0.01),
+    ("tau", 0.0),  # target nets that never move
     ("actor_lr", 0.0),
     ("critic_lr", -1e-3),
     ("alpha_lr", math.nan),

@@ -288,6 +288,8 @@ def test_presets_async_vectorization_and_clear_errors():
         make_gym("gym", 1, id="Pendulum-v7")
     with pytest.raises(ValueError, match=r"env.vectorization='threads' is invalid: must be one of \('sync', 'async'\)"):
         make_gym("gym", 1, id="Pendulum-v1", vectorization="threads")
+    with pytest.raises(ValueError, match=r"env options \['foo'\] are not all settings of env.id='Pendulum-v1'"):
+        make_gym("gym", 1, id="Pendulum-v1", foo=1)
     with pytest.raises(ValueError, match="env=bipedal_walker is BipedalWalker-v3; env.id='Ant-v5' contradicts it"):
         make_gym("bipedal_walker", 1, id="Ant-v5")
     import envs
@@ -464,7 +466,7 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
     shutil.copytree(lanes, copy)
     with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9, 0.9\] contradicts the state being continued"):
         run(resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"]))
-    with pytest.raises(ValueError, match=r"has shape \(2[,)].*this configuration's state has \(3[,)].*num_seeds"):
+    with pytest.raises(ValueError, match=r"num_seeds=3 differs from the run's num_seeds=2: .*a resume cannot change"):
         run(resume_config(copy, ["num_seeds=3", "total_env_steps=1000"]))
     run(resume_config(copy, ["total_env_steps=1000"]))
     rows = list(csv.DictReader((copy / "episodes.csv").open()))
@@ -603,6 +605,15 @@ def test_num_seeds_is_validated_and_host_only(tmp_path):
 
     with pytest.raises(ValueError, match="num_seeds=0 is invalid"):
         HostConfig(num_seeds=0)
+    with pytest.raises(ValueError, match=r"batch_size=300 is invalid: must be <= buffer_capacity=200"):
+        HostConfig(batch_size=300, buffer_capacity=200)
+    with pytest.raises(ValueError, match=r"batch_growth_updates=100 needs batch_size_start"):
+        HostConfig(batch_growth_updates=100)
+    HostConfig(seed=2**32 - 2, num_seeds=2)  # the last lane's seed is 2**32 - 1
+    with pytest.raises(ValueError, match=r"seed=4294967295 is invalid: must be an integer in \[0, 4294967295\)"):
+        HostConfig(seed=2**32 - 1, num_seeds=2)
+    with pytest.raises(ValueError, match=r"lane_hparams.n_dropped_per_critic=1.5 is invalid: must be an integer"):
+        HostConfig(num_seeds=2, lane_hparams={"n_dropped_per_critic": [1.5, 2]})
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):

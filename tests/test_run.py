@@ -90,10 +90,19 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [256, 512]
-    with pytest.raises(ValueError, match="continues that run's own env"):
-        from tqc_jax.run import resume_config
+    from tqc_jax.run import resume_config
 
+    with pytest.raises(ValueError, match="continues that run's own env"):
         resume_config(run_dir, ["env=ant"])
+    # what shapes the checkpointed state is the run's own; naming the key, not the array that no longer fits
+    for override, message in (("num_envs=16", r"num_envs=16 differs from the run's num_envs=8"),
+                              ("algo.critic_hidden=[32,32]",
+                               r"algo.critic_hidden=\[32, 32\] differs from the run's algo.critic_hidden=\[16, 16\]")):
+        with pytest.raises(ValueError, match=message):
+            resume_config(run_dir, [override])
+    resume_config(run_dir, ["num_envs=8", "total_env_steps=1024"])  # the same value is no change
+    with pytest.raises(ValueError, match=r"its checkpoint is at env step 512, past total_env_steps=256"):
+        run(resume_config(run_dir, ["total_env_steps=256"]))
 
 
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
@@ -129,6 +138,49 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
     notes = rounding_notes({"total_env_steps": 5_000_000, "eval_every": 1000, "checkpoint_every": 100}, 512)
     assert notes == ["note: whole iterations of num_envs x unroll_length = 512 env steps: total_env_steps "
                      "5,000,000 -> 5,000,192, eval_every 1,000 -> 512, checkpoint_every 100 -> 512"]
+
+
+@pytest.mark.parametrize("override,message", [
+    ("eval_every=abc", r"eval_every='abc' is invalid: must be an integer >= 1"),
+    ("checkpoint_every=0", r"checkpoint_every=0 is invalid: must be an integer >= 1"),
+    ("checkpoint_buffer=no", r"checkpoint_buffer='no' is invalid: must be true or false"),
+    ("progress=1", r"progress=1 is invalid: must be true or false"),
+    ("compilation_cache=123", r"compilation_cache=123 is invalid: must be a directory path or null"),
+    ("+eval_every_x=3", r"unknown top-level keys \['eval_every_x'\]: nothing reads them"),
+    ("batch_size=5000", r"batch_size=5000 is invalid: must be <= buffer_capacity=4096"),
+    ("buffer_capacity=16", r"buffer_capacity=16 is invalid: must be >= num_envs x unroll_length = 32"),
+    ("n_step=51", r"n_step=51 is invalid: must be <= env.episode_length=50"),
+    ("eval_envs=0", r"eval_envs=0 is invalid: must be an integer >= 1"),
+    ("seed=4294967296", r"seed=4294967296 is invalid: must be an integer in \[0, 4294967296\)"),
+    ("algo.tau=0", r"algo.tau=0 is invalid: must be in \(0.0, 1.0\]"),
+    ("algo.gamma=1.0", r"algo.gamma=1.0 is invalid: must be in \[0.0, 1.0\)"),
+    ("+env.foo=1", r"env options \['foo'\] are not all settings of env=pendulum"),
+    ("env.name=pendulm", r"env='pendulm' is unknown: valid names are .*pendulum.*gymnasium \(host\) envs: gym"),
+])
+def test_bad_run_settings_are_named_before_anything_is_written(tmp_path, override, message):
+    run_dir = tmp_path / "r"
+    with pytest.raises(ValueError, match=message):
+        run(tiny_cfg(run_dir, override))
+    assert not run_dir.exists()
+
+
+def test_a_misspelt_env_name_under_the_gym_preset_is_named_not_the_loops_settings(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=["env=gym", "env.name=bipedal_walkr", f"run_dir={tmp_path / 'g'}"])
+    with pytest.raises(ValueError, match=r"env='bipedal_walkr' is unknown: .*gymnasium \(host\) envs: .*bipedal_walker"):
+        run(cfg)
+
+
+def test_a_run_that_never_updates_or_acts_says_so_at_the_start(tmp_path, capsys):
+    run(tiny_cfg(tmp_path / "r", "total_env_steps=64", "learning_starts=65", "warmup_steps=100",
+                 "eval_every=64", "checkpoint_every=64"))
+    out = capsys.readouterr().out
+    assert "note: learning_starts=65 > total_env_steps=64: no update will run" in out
+    assert "note: warmup_steps=100 >= total_env_steps=64: every action of the run is uniformly random" in out
+    rows = list(csv.DictReader((tmp_path / "r" / "metrics.csv").open()))
+    assert rows and all(float(r["learning"]) == 0 for r in rows)
 
 
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
@@ -313,6 +365,18 @@ def test_evaluate_cli_on_pendulum(tmp_path):
     assert result["eval_return_min"] <= result["eval_return_mean"] <= result["eval_return_max"]
     with pytest.raises(SystemExit, match="unknown keys"):
         main([f"run_dir={run_dir}", "episode=3"])
+    for args, message in (([f"run_dir={run_dir}", "episodes=abc"], r"episodes='abc' is invalid: must be an integer >= 1"),
+                          ([f"run_dir={run_dir}", "episodes=0"], r"episodes='0' is invalid: must be an integer >= 1"),
+                          ([f"run_dir={run_dir}", "seed=-1"], r"seed='-1' is invalid: must be an integer >= 0"),
+                          ([f"run_dir={run_dir}", "render=maybe"], r"render='maybe' is invalid: must be true or false"),
+                          ([f"run_dir={run_dir}", "--episodes", "3"], r"arguments are key=value \(no flags\)"),
+                          ([f"run_dir={tmp_path / 'none'}"], r"run_dir=.*none' is not a run directory: it has no config")):
+        with pytest.raises(SystemExit, match=message):
+            main(args)
+    from tqc_jax.evaluate import evaluate
+
+    with pytest.raises(ValueError, match=r"run_dir=.*none' is not a run directory"):
+        evaluate(tmp_path / "none")
 
 
 def test_brax_viewer_and_video_of_an_episode(tmp_path):

@@ -263,10 +263,20 @@ def test_warmup_actions_are_uniform_in_bounds():
 
 
 @pytest.mark.parametrize("field,value", [("num_envs", 0), ("batch_size", -1), ("updates_per_step", 0.0),
-                                         ("reward_scale", float("nan")), ("normalize_obs", 1)])
+                                         ("reward_scale", float("nan")), ("normalize_obs", 1),
+                                         ("seed", 2**32), ("total_env_steps", 2**31)])
 def test_bad_train_config(field, value):
-    with pytest.raises(ValueError, match=f"{field}="):
+    with pytest.raises(ValueError, match=f"{field}={value!r} is invalid"):
         TrainConfig(**{field: value})
+
+
+def test_buffer_sizes_that_no_iteration_or_batch_fits_are_refused():
+    """The ring must hold one iteration's num_envs x unroll_length transitions and one batch."""
+    TrainConfig(num_envs=8, unroll_length=4, buffer_capacity=32, batch_size=32)  # exactly fits
+    with pytest.raises(ValueError, match=r"buffer_capacity=31 is invalid: must be >= num_envs x unroll_length = 32"):
+        TrainConfig(num_envs=8, unroll_length=4, buffer_capacity=31, batch_size=16)
+    with pytest.raises(ValueError, match=r"batch_size=33 is invalid: must be <= buffer_capacity=32"):
+        TrainConfig(num_envs=8, unroll_length=4, buffer_capacity=32, batch_size=33)
 
 
 def test_too_few_updates_per_iteration_is_refused():

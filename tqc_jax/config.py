@@ -41,9 +41,9 @@ def _check_real(field: str, value: Any, lo: float, hi: float, *, lo_open: bool, 
 
 
 # the allowed values of the traced settings (agent.HParams), (lo, hi, lo open, hi open): checked here
-# and, per lane, by the host loop's lane_hparams
+# and, per lane, by the host loop's lane_hparams (tau 0 would be target nets that never move)
 HPARAM_RANGES: dict[str, tuple[float, float, bool, bool]] = dict(
-    gamma=(0.0, 1.0, False, True), tau=(0.0, 1.0, False, False), actor_lr=(0.0, 1.0, True, False),
+    gamma=(0.0, 1.0, False, True), tau=(0.0, 1.0, True, False), actor_lr=(0.0, 1.0, True, False),
     critic_lr=(0.0, 1.0, True, False), alpha_lr=(0.0, 1.0, True, False), target_entropy=(-1e6, 1e6, False, False))
 
 

@@ -195,22 +195,47 @@ def gif_durations(n: int, fps: float) -> list[int]:
     return [b - a for a, b in zip(ends, ends[1:])]
 
 
+USAGE = "usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0]"
+
+
+def _int_arg(args: dict, key: str, default: int, lo: int) -> int:
+    value = args.get(key, str(default))
+    try:
+        number = int(value)
+    except ValueError:
+        number = None
+    if number is None or number < lo:
+        raise SystemExit(f"{key}={value!r} is invalid: must be an integer >= {lo}\n{USAGE}")
+    return number
+
+
+def _bool_arg(args: dict, key: str) -> bool:
+    value = args.get(key, "false").lower()
+    if value not in ("1", "true", "yes", "0", "false", "no"):
+        raise SystemExit(f"{key}={args[key]!r} is invalid: must be true or false\n{USAGE}")
+    return value in ("1", "true", "yes")
+
+
 def main(argv: list[str] | None = None) -> None:
-    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv))
+    argv = sys.argv[1:] if argv is None else argv
+    loose = [a for a in argv if "=" not in a or a.startswith("-")]
+    if loose:
+        raise SystemExit(f"arguments are key=value (no flags): {loose}\n{USAGE}")
+    args = dict(a.split("=", 1) for a in argv)
     unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane"}
     if unknown or "run_dir" not in args:
-        raise SystemExit(f"usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0]"
-                         f"{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
+        raise SystemExit(f"{USAGE}{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
     saved = Path(args["run_dir"]) / "config.yaml"
-    if saved.exists():  # the CLI, not the library function, shares the training run's compiled programs
-        from omegaconf import OmegaConf
+    if not saved.exists():
+        raise SystemExit(f"run_dir={args['run_dir']!r} is not a run directory: it has no config.yaml")
+    episodes, seed, lane = _int_arg(args, "episodes", 10, 1), _int_arg(args, "seed", 0, 0), _int_arg(args, "lane", 0, 0)
+    render = _bool_arg(args, "render")
+    from omegaconf import OmegaConf  # the CLI, not the library function, shares the training run's compiled programs
 
-        from tqc_jax.run import use_compilation_cache
+    from tqc_jax.run import use_compilation_cache
 
-        use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
-    result = evaluate(args["run_dir"], int(args.get("episodes", 10)),
-                      args.get("render", "false").lower() in ("1", "true", "yes"), int(args.get("seed", 0)),
-                      int(args.get("lane", 0)))
+    use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
+    result = evaluate(args["run_dir"], episodes, render, seed, lane)
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "
           f"return {result['eval_return_mean']:.1f} ± {result['eval_return_std']:.1f} "
           f"[{result['eval_return_min']:.1f}, {result['eval_return_max']:.1f}], "

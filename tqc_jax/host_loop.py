@@ -107,9 +107,17 @@ class HostConfig:
             raise ValueError(f"host_scan_steps={self.host_scan_steps!r} is invalid: must be auto or an integer >= 0")
         for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("batch_growth_updates", 0), ("batch_size_steps", 1),
-                         ("train_freq", 1), ("scan_unroll", 1), ("seed", 0), ("num_seeds", 1), ("n_step", 1),
+                         ("train_freq", 1), ("scan_unroll", 1), ("num_seeds", 1), ("n_step", 1),
                          ("host_scan_steps", 0)):
             _check_int(name, getattr(self, name), lo)
+        _check_int("seed", self.seed, 0, 2**32 - self.num_seeds + 1)  # 32-bit keys; lanes use seed .. seed+lanes-1
+        if self.batch_size > self.buffer_capacity:
+            raise ValueError(f"batch_size={self.batch_size} is invalid: must be <= buffer_capacity="
+                             f"{self.buffer_capacity} (no update could ever draw a batch)")
+        if self.batch_growth_updates > 0 and self.batch_size_start is None:
+            raise ValueError(f"batch_growth_updates={self.batch_growth_updates} needs batch_size_start (the size the "
+                             f"batch grows from to batch_size={self.batch_size}); set it, or leave "
+                             "batch_growth_updates 0 for a constant batch")
         for name in ("batch_size_start", "learning_starts"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < (1 if name == "batch_size_start" else 0)):
@@ -147,8 +155,9 @@ class HostConfig:
                                      f"{self.num_seeds} finite numbers, one per lane")
                 for v in values:  # the ranges the algorithm's config enforces (atoms dropped: >= 0 here, < M at init)
                     if name == "n_dropped_per_critic":
-                        if v < 0:
-                            raise ValueError(f"lane_hparams.{name}={v!r} is invalid: must be >= 0")
+                        if v < 0 or v != int(v):
+                            raise ValueError(f"lane_hparams.{name}={v!r} is invalid: must be an integer >= 0 "
+                                             "(atoms dropped per critic)")
                     else:
                         check_hparam(f"lane_hparams.{name}", name, v)
             object.__setattr__(self, "lane_hparams",

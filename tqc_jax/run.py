@@ -45,6 +45,10 @@ def build(cfg: Any, train_env: bool = True):
     num_seeds simulators (processes where async), is not made, and None comes back in its place; an
     on-device env is made either way (it allocates nothing until reset, and its shapes are the state's)."""
     cfg = _as_dict(cfg)
+    envs.check_name(cfg["env"]["name"])  # before either loop's settings: a typo must not be blamed on them
+    eval_envs = cfg.get("eval_envs", 16)
+    if isinstance(eval_envs, bool) or not isinstance(eval_envs, int) or eval_envs < 1:
+        raise ValueError(f"eval_envs={eval_envs!r} is invalid: must be an integer >= 1 (episodes per evaluation)")
     algo = dict(cfg["algo"])
     name = algo.pop("name")
     configs = {"tqc": (TQCConfig, make_tqc), "sac": (SACConfig, make_sac)}
@@ -55,7 +59,10 @@ def build(cfg: Any, train_env: bool = True):
     unknown = set(algo) - fields - (_TQC_ONLY if name == "sac" else set())
     if unknown:
         raise ValueError(f"algo has unknown keys {sorted(unknown)} for {name}; allowed: {sorted(fields)}")
-    algo_cfg = config_cls(**{k: v for k, v in algo.items() if k in fields})
+    try:
+        algo_cfg = config_cls(**{k: v for k, v in algo.items() if k in fields})
+    except ValueError as err:  # the dataclass names its field; on the command line it is algo.<field>
+        raise ValueError(f"algo.{err}") from None
     env_cfg = cfg["env"]
     if gym_envs.is_gym(env_cfg["name"]):
         return _build_host(cfg, algo_cfg, make_agent, train_env)
@@ -65,15 +72,28 @@ def build(cfg: Any, train_env: bool = True):
     env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
                   action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
-    env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
-    eval_envs = cfg.get("eval_envs", 16)
+    if train_cfg.n_step > env_cfg["episode_length"]:
+        raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= env.episode_length="
+                         f"{env_cfg['episode_length']} (a return cannot span more steps than an episode has)")
+    env = _make_env(env_cfg, train_cfg.num_envs, env_kw)
     eval_device, shards = eval_placement(cfg.get("eval_device"), cfg.get("eval_shards", "auto"), eval_envs)
     with jax.default_device(eval_device):  # the eval env's arrays where it runs (None: the default device)
-        eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)
+        eval_env = _make_env(env_cfg, eval_envs // shards, env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
                            eval_device=eval_device, eval_shards=shards)
     return trainer, train_cfg, env
+
+
+def _make_env(env_cfg: dict, num_envs: int, env_kw: dict):
+    """`envs.make`, with an option the env does not take named as the `env.` key it came from."""
+    try:
+        return envs.make(env_cfg["name"], num_envs, **env_kw)
+    except TypeError as err:
+        if "argument" not in str(err) or not env_options(env_cfg):
+            raise
+        raise ValueError(f"env options {sorted(env_options(env_cfg))} are not all settings of env="
+                         f"{env_cfg['name']}: {err}") from err
 
 
 EVAL_DEVICES = (None, "cpu")
@@ -276,6 +296,7 @@ def run(cfg: Any) -> Path:
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
+    check_run_settings(cfg)
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
     run_dir = Path(resume or cfg.get("run_dir") or
@@ -296,6 +317,13 @@ def run(cfg: Any) -> Path:
         found = checkpoint.latest(run_dir / "checkpoints")
         if found is None:
             raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
+        at = found[0]
+        # the last (vector) step may pass total_env_steps: on device by up to an iteration, on the host a step
+        per = train_cfg.env_steps_per_iteration if isinstance(train_cfg, TrainConfig) else \
+            train_cfg.num_envs * train_cfg.num_seeds
+        if at > math.ceil(train_cfg.total_env_steps / per) * per:
+            raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
+                             f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
         state = restore_state(found[1], state, cfg)
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
@@ -368,6 +396,57 @@ def run(cfg: Any) -> Path:
         log.close()
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
+
+
+# the run's own keys (the loops' settings are checked by TrainConfig / HostConfig, the algorithm's by its config)
+_RUN_INTS = (("eval_every", 1), ("checkpoint_every", 1))
+_RUN_BOOLS = ("progress", "checkpoint_buffer")
+
+
+def check_run_settings(cfg: dict) -> None:
+    """The run-level keys, before anything is built or written: eval_every and checkpoint_every integers >= 1,
+    progress and checkpoint_buffer true/false, compilation_cache a path or null, no top-level key the configs do
+    not define (a `+key=...` nothing reads), and a note where learning_starts or warmup_steps cover the run (on
+    device the last iteration may pass total_env_steps, which the note does not count on)."""
+    from tqc_jax.config import _check_int
+
+    for key, lo in _RUN_INTS:
+        if key in cfg:
+            _check_int(key, cfg[key], lo)
+    for key in _RUN_BOOLS:
+        if key in cfg and not isinstance(cfg[key], bool):
+            raise ValueError(f"{key}={cfg[key]!r} is invalid: must be true or false")
+    cache = cfg.get("compilation_cache")
+    if cache is not None and not isinstance(cache, str):
+        raise ValueError(f"compilation_cache={cache!r} is invalid: must be a directory path or null (off)")
+    unknown = sorted(set(cfg) - known_keys())
+    if unknown:
+        raise ValueError(f"unknown top-level keys {unknown}: nothing reads them; the keys are those of "
+                         f"configs/config.yaml ({', '.join(sorted(known_keys() - {'env', 'algo'}))})")
+    total = cfg.get("total_env_steps")
+    for key in ("learning_starts", "warmup_steps"):
+        value = cfg.get(key)
+        # updates run once env_steps (counted after a step's collection) reach learning_starts; the last step is
+        # total_env_steps' (or past it on device); every action is random while env_steps < warmup_steps
+        if isinstance(total, int) and isinstance(value, int) and not isinstance(value, bool) and \
+                (value > total if key == "learning_starts" else value >= total):
+            print(f"note: {key}={value:,} {'>' if key == 'learning_starts' else '>='} total_env_steps={total:,}: "
+                  + ("no update will run (the run only collects)" if key == "learning_starts"
+                     else "every action of the run is uniformly random"), flush=True)
+
+
+def known_keys() -> set[str]:
+    """The top-level keys of configs/config.yaml (the only ones a run reads), and the env and algo groups."""
+    global _KNOWN_KEYS
+    if _KNOWN_KEYS is None:
+        from omegaconf import OmegaConf
+
+        root = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "config.yaml")
+        _KNOWN_KEYS = {k for k in root if k not in ("defaults", "hydra")} | {"env", "algo", "hydra"}
+    return _KNOWN_KEYS
+
+
+_KNOWN_KEYS: set[str] | None = None
 
 
 def rounding_notes(cfg: dict, per_iteration: int) -> list[str]:
@@ -744,7 +823,9 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
     caller closes the eval env (`close_envs`), which is closed here where the load fails."""
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    if not (Path(run_dir) / "config.yaml").exists():
+        raise ValueError(f"run_dir={str(run_dir)!r} is not a run directory: it has no config.yaml")
+    cfg = OmegaConf.to_container(OmegaConf.load(Path(run_dir) / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
     # evaluated in line, on the default device: nothing trains beside it, and the episodes are the same either way
     # (an evaluation's episodes do not depend on its shards, `train.make_trainer`'s evaluate_actor)
@@ -789,6 +870,17 @@ def main() -> None:
         raise SystemExit(130)
 
 
+# settings that shape the checkpointed state (env states, buffer, lanes, networks): fixed for a run's life
+_STATE_SHAPE_KEYS = ("num_envs", "buffer_capacity", "num_seeds", "algo.n_critics", "algo.n_quantiles",
+                     "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm")
+
+
+def _plain(value: Any) -> Any:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
 def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
     """The run's own saved config, with the command line's `key=value` overrides on top (e.g. a larger
     total_env_steps); choosing another env or algo group is refused, since the state would not fit."""
@@ -801,7 +893,13 @@ def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
     groups = [o for o in rest if o.split("=", 1)[0].lstrip("+~") in ("env", "algo")]
     if groups:
         raise ValueError(f"resume={str(run_dir)!r} continues that run's own env and algo; drop {groups}")
-    cfg = OmegaConf.merge(OmegaConf.load(path), OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    saved = OmegaConf.load(path)
+    cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    for key in _STATE_SHAPE_KEYS:
+        before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
+        if before != after:
+            raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: the "
+                             f"checkpoint's state has the run's shapes, so a resume cannot change {key}")
     cfg.resume = str(run_dir)
     return OmegaConf.to_container(cfg, resolve=True)
 

@@ -52,10 +52,19 @@ class TrainConfig:
     split_iteration: bool = False
 
     def __post_init__(self) -> None:
-        for name, lo in (("total_env_steps", 1), ("num_envs", 1), ("unroll_length", 1), ("batch_size", 1),
-                         ("buffer_capacity", 1), ("warmup_steps", 0), ("learning_starts", 0), ("scan_unroll", 1),
-                         ("seed", 0), ("n_step", 1)):
+        for name, lo in (("num_envs", 1), ("unroll_length", 1), ("batch_size", 1), ("buffer_capacity", 1),
+                         ("warmup_steps", 0), ("learning_starts", 0), ("scan_unroll", 1), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
+        _check_int("total_env_steps", self.total_env_steps, 1, 2**31)  # the state's env-step counter is int32
+        _check_int("seed", self.seed, 0, 2**32)  # jax.random.key keeps 32 bits: 2**32 would be seed 0 again
+        per_iteration = self.num_envs * self.unroll_length
+        if self.buffer_capacity < per_iteration:
+            raise ValueError(
+                f"buffer_capacity={self.buffer_capacity} is invalid: must be >= num_envs x unroll_length = "
+                f"{per_iteration} (the transitions one iteration writes into the ring)")
+        if self.batch_size > self.buffer_capacity:
+            raise ValueError(f"batch_size={self.batch_size} is invalid: must be <= buffer_capacity="
+                             f"{self.buffer_capacity} (no update could ever draw a batch)")
         for name in ("updates_per_step", "reward_scale"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
