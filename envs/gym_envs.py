@@ -110,6 +110,8 @@ class GymVectorEnv:
         kwargs = dict(make_kwargs)
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
+        # the steps an episode may last (None: the id sets no limit)
+        self.time_limit = episode_length if episode_length is not None else gym.registry[env_id].max_episode_steps
         mode = gym.vector.AutoresetMode.NEXT_STEP
         try:
             self.env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization,

@@ -601,10 +601,17 @@ def test_an_mp4_writer_that_cannot_encode_falls_back_to_a_gif(tmp_path, monkeypa
 
 
 def test_num_seeds_is_validated_and_host_only(tmp_path):
+    from hydra import compose, initialize_config_dir
+
     from tqc_jax.host_loop import HostConfig
 
     with pytest.raises(ValueError, match="num_seeds=0 is invalid"):
         HostConfig(num_seeds=0)
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        gym_cfg = compose("config", overrides=["env=gym", "env.id=Pendulum-v1", "n_step=201",
+                                               f"run_dir={tmp_path / 'n'}"])
+    with pytest.raises(ValueError, match=r"n_step=201 is invalid: must be <= the episode's time limit 200"):
+        run(gym_cfg)  # Pendulum-v1's max_episode_steps
     with pytest.raises(ValueError, match=r"batch_size=300 is invalid: must be <= buffer_capacity=200"):
         HostConfig(batch_size=300, buffer_capacity=200)
     with pytest.raises(ValueError, match=r"batch_growth_updates=100 needs batch_size_start"):
@@ -614,8 +621,6 @@ def test_num_seeds_is_validated_and_host_only(tmp_path):
         HostConfig(seed=2**32 - 1, num_seeds=2)
     with pytest.raises(ValueError, match=r"lane_hparams.n_dropped_per_critic=1.5 is invalid: must be an integer"):
         HostConfig(num_seeds=2, lane_hparams={"n_dropped_per_critic": [1.5, 2]})
-    from hydra import compose, initialize_config_dir
-
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
         cfg = compose("config", overrides=["env=pendulum", "num_seeds=3", f"run_dir={tmp_path / 'y'}"])
     with pytest.raises(ValueError, match="num_seeds=3 does not apply to on-device"):

@@ -161,6 +161,11 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = Tru
     env_cfg = dict(cfg["env"])
     name = env_cfg.pop("name")
     eval_env = gym_envs.make_gym(name, cfg.get("eval_envs", 16), seed=host_cfg.seed + 1, **env_cfg)
+    limit = getattr(eval_env, "time_limit", None)
+    if limit is not None and host_cfg.n_step > limit:
+        eval_env.close()
+        raise ValueError(f"n_step={host_cfg.n_step} is invalid: must be <= the episode's time limit {limit} "
+                         "(env.episode_length, else the gymnasium id's max_episode_steps)")
     env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg) \
         if train_env else None
     agent = make_agent(algo_cfg, eval_env.observation_size, eval_env.action_size)
