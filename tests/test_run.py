@@ -309,6 +309,14 @@ class NaNRewardPendulum(Pendulum):
         return state.replace(info=dict(state.info, t=jnp.zeros(())))
 
 
+def test_a_reward_scale_that_overflows_float32_is_named_as_the_reward_not_what_it_broke(tmp_path):
+    """The stored reward (times reward_scale) is what is checked: pendulum's first rewards, a few units, times 1e38
+    are inf in float32, and the run stops at the first logging point naming the reward and the first env step
+    (8 envs: steps 1-8), before the critics trained on it and the observations went NaN."""
+    with pytest.raises(NonFiniteError, match=r"non-finite reward at env step [1-8];"):
+        run(tiny_cfg(tmp_path / "r", "reward_scale=1e38"))
+
+
 def test_a_nan_reward_in_the_warm_up_stops_the_run_naming_its_step(tmp_path, monkeypatch):
     """A NaN reward before learning starts leaves the losses finite (nothing learns yet) and the observations
     too: the run still stops at the next logging point, naming the env step where the reward went NaN, and

@@ -253,8 +253,9 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             next_obs=next_env_state.info["final_obs"],  # the true next obs, also where the env reset
         )
         episode_return = state.episode_return + next_env_state.reward
-        # a non-finite reward or observation this step (the run stops at its next logging point, naming it)
-        nonfinite = jnp.stack([~jnp.all(jnp.isfinite(next_env_state.reward)),
+        # a non-finite reward or observation this step (the run stops at its next logging point, naming it); the
+        # reward as stored, times reward_scale, so a scale that overflows float32 is named as the reward's fault
+        nonfinite = jnp.stack([~jnp.all(jnp.isfinite(transition.reward)),
                                ~(jnp.all(jnp.isfinite(next_env_state.obs))
                                  & jnp.all(jnp.isfinite(next_env_state.info["final_obs"])))])
         finished = (jnp.sum(done), jnp.sum(episode_return * done), nonfinite)
