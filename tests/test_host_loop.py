@@ -1090,6 +1090,15 @@ def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, mo
     assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))
 
 
+def test_a_reward_scale_that_overflows_float32_stops_the_host_run_at_its_first_step(tmp_path):
+    """The reward checked is the one stored, times reward_scale in float32: the scripted env's rewards of 1 times
+    1e39 are inf there, so the first vector step (2 envs: env step 2) stops the run."""
+    from tqc_jax.run import NonFiniteError
+
+    with pytest.raises(NonFiniteError, match=r"^non-finite reward at env step 2; the run stopped$"):
+        run(_cfg(tmp_path, "big", "reward_scale=1e39", "total_env_steps=200", "warmup_steps=20"))
+
+
 def test_host_scan_steps_auto_picks_scan_mode_only_where_it_was_measured_faster(monkeypatch):
     """auto: 100 steps a call on a GPU/TPU backend at one env, one lane and train_freq 1; step by step (0) at
     more envs or lanes, with train_freq > 1, and on the CPU backend; an integer is kept as given."""

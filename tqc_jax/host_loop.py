@@ -785,8 +785,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         except Exception:
             interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
             raise
-        for name, key_ in (("reward", "reward"), ("observation", "next_obs")):  # before anything is stored
-            finite = np.isfinite(step[key_]).reshape(lanes * n, -1).all(axis=1)
+        with np.errstate(over="ignore"):  # the reward as the buffer stores it: times reward_scale, in float32
+            stored_reward = np.asarray(step["reward"] * hc.reward_scale, np.float32)
+        for name, values in (("reward", stored_reward), ("observation", step["next_obs"])):  # before anything is stored
+            finite = np.isfinite(values).reshape(lanes * n, -1).all(axis=1)
             if not finite.all():
                 from tqc_jax.run import NonFiniteError
 
