@@ -1090,6 +1090,31 @@ def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, mo
     assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))
 
 
+def test_a_finished_host_run_resumed_unchanged_is_accepted_past_a_multiple_of_num_envs(tmp_path):
+    """A host run's env_steps is the least lane's stored rows, so where envs reset its last vector step can end
+    off a multiple of num_envs, past total_env_steps by up to num_envs - 1: LunarLander's 4 envs (seeded) end at
+    307 for a budget of 304, which is past 304 rounded up to a multiple of 4. A resume with the same budget is a
+    finished run continued, not a budget below its checkpoint."""
+    from hydra import compose, initialize_config_dir
+
+    from tqc_jax.checkpoint import latest
+    from tqc_jax.run import resume_config
+
+    run_dir = tmp_path / "ll"
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=[
+            "env=gym", "env.id=LunarLanderContinuous-v3", "num_envs=4", "total_env_steps=304", "warmup_steps=1000",
+            "learning_starts=null", "batch_size=32", "buffer_capacity=1000", "algo.n_critics=2", "algo.n_quantiles=5",
+            "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_every=10000", "checkpoint_every=10000",
+            "eval_envs=1", "env.episode_length=150", "progress=false", "compilation_cache=null", f"run_dir={run_dir}"])
+    run(cfg)
+    step = latest(run_dir / "checkpoints")[0]
+    assert 304 < step < 304 + 4 and step > -(-304 // 4) * 4  # the case itself: past the rounded-up budget
+    rows = (run_dir / "episodes.csv").read_text()
+    run(resume_config(run_dir, []))
+    assert latest(run_dir / "checkpoints")[0] == step and (run_dir / "episodes.csv").read_text() == rows
+
+
 def test_a_reward_scale_that_overflows_float32_stops_the_host_run_at_its_first_step(tmp_path):
     """The reward checked is the one stored, times reward_scale in float32: the scripted env's rewards of 1 times
     1e39 are inf there, so the first vector step (2 envs: env step 2) stops the run."""

@@ -105,6 +105,34 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path):
         run(resume_config(run_dir, ["total_env_steps=256"]))
 
 
+def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_path):
+    """num_envs shapes an on-device run's env states, not a host run's checkpoint; buffer_capacity shapes the
+    buffer only where the checkpoint holds it (checkpoint_buffer)."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax.run import resume_config
+
+    def saved(name, env, **keys):
+        d = tmp_path / name
+        d.mkdir()
+        OmegaConf.save(OmegaConf.create(dict(dict(num_envs=4, buffer_capacity=1000, num_seeds=1, checkpoint_buffer=True,
+                                                  algo={"n_critics": 2}), env={"name": env}, **keys)), d / "config.yaml")
+        return d
+
+    device, host = saved("device", "pendulum"), saved("host", "gym")
+    with pytest.raises(ValueError, match=r"num_envs=2 differs from the run's num_envs=4"):
+        resume_config(device, ["num_envs=2"])
+    assert resume_config(host, ["num_envs=2"])["num_envs"] == 2
+    with pytest.raises(ValueError, match=r"buffer_capacity=500 differs from the run's buffer_capacity=1000"):
+        resume_config(device, ["buffer_capacity=500"])
+    assert resume_config(device, ["buffer_capacity=500", "checkpoint_buffer=false"])["buffer_capacity"] == 500
+    assert resume_config(saved("lean", "pendulum", checkpoint_buffer=False), ["buffer_capacity=500"])
+    with pytest.raises(ValueError, match=r"num_seeds=2 differs from the run's num_seeds=1"):
+        resume_config(host, ["num_seeds=2"])
+    with pytest.raises(ValueError, match=r"algo.n_critics=3 differs from the run's algo.n_critics=2"):
+        resume_config(host, ["algo.n_critics=3"])
+
+
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
     run_dir = run(tiny_cfg(tmp_path / "r", "total_env_steps=256", "eval_every=256", "checkpoint_every=256"))
     before = (run_dir / "metrics.csv").read_text()

@@ -270,6 +270,13 @@ def test_bad_train_config(field, value):
         TrainConfig(**{field: value})
 
 
+def test_a_budget_whose_whole_iterations_reach_2_31_is_refused():
+    """The loop runs whole iterations, so the budget rounds up; the int32 env-step counter must hold that."""
+    TrainConfig(total_env_steps=2**31 - 1024, num_envs=1024, buffer_capacity=1024)
+    with pytest.raises(ValueError, match=r"total_env_steps=2147483647 is invalid: rounded up to whole iterations"):
+        TrainConfig(total_env_steps=2**31 - 1, num_envs=1024, buffer_capacity=1024)
+
+
 def test_buffer_sizes_that_no_iteration_or_batch_fits_are_refused():
     """The ring must hold one iteration's num_envs x unroll_length transitions and one batch."""
     TrainConfig(num_envs=8, unroll_length=4, buffer_capacity=32, batch_size=32)  # exactly fits

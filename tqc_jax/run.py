@@ -323,10 +323,14 @@ def run(cfg: Any) -> Path:
         if found is None:
             raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
         at = found[0]
-        # the last (vector) step may pass total_env_steps: on device by up to an iteration, on the host a step
-        per = train_cfg.env_steps_per_iteration if isinstance(train_cfg, TrainConfig) else \
-            train_cfg.num_envs * train_cfg.num_seeds
-        if at > math.ceil(train_cfg.total_env_steps / per) * per:
+        # the last step may pass total_env_steps: on device up to a whole iteration; on the host by up to a vector
+        # step's rows (its env_steps is the least lane's count, so not a multiple of num_envs where envs reset)
+        if isinstance(train_cfg, TrainConfig):
+            per = train_cfg.env_steps_per_iteration
+            last = math.ceil(train_cfg.total_env_steps / per) * per
+        else:
+            last = train_cfg.total_env_steps + train_cfg.num_envs * train_cfg.num_seeds - 1
+        if at > last:
             raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
                              f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
         state = restore_state(found[1], state, cfg)
@@ -875,7 +879,8 @@ def main() -> None:
         raise SystemExit(130)
 
 
-# settings that shape the checkpointed state (env states, buffer, lanes, networks): fixed for a run's life
+# settings that shape the checkpointed state (on device the env states; the buffer where it is checkpointed; the
+# host loop's lanes; the networks): fixed for a run's life
 _STATE_SHAPE_KEYS = ("num_envs", "buffer_capacity", "num_seeds", "algo.n_critics", "algo.n_quantiles",
                      "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm")
 
@@ -900,7 +905,11 @@ def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
         raise ValueError(f"resume={str(run_dir)!r} continues that run's own env and algo; drop {groups}")
     saved = OmegaConf.load(path)
     cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    host = gym_envs.is_gym(OmegaConf.select(saved, "env.name"))
     for key in _STATE_SHAPE_KEYS:
+        if (key == "num_envs" and host) or (key == "buffer_capacity" and not OmegaConf.select(cfg, "checkpoint_buffer",
+                                                                                              default=True)):
+            continue  # a host run's checkpoint holds no env states; a buffer-less one restores no buffer
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before != after:
             raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: the "

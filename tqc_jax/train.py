@@ -58,6 +58,9 @@ class TrainConfig:
         _check_int("total_env_steps", self.total_env_steps, 1, 2**31)  # the state's env-step counter is int32
         _check_int("seed", self.seed, 0, 2**32)  # jax.random.key keeps 32 bits: 2**32 would be seed 0 again
         per_iteration = self.num_envs * self.unroll_length
+        if math.ceil(self.total_env_steps / per_iteration) * per_iteration >= 2**31:  # whole iterations, rounded up
+            raise ValueError(f"total_env_steps={self.total_env_steps} is invalid: rounded up to whole iterations of "
+                             f"num_envs x unroll_length = {per_iteration} it reaches 2**31, past the int32 counter")
         if self.buffer_capacity < per_iteration:
             raise ValueError(
                 f"buffer_capacity={self.buffer_capacity} is invalid: must be >= num_envs x unroll_length = "
