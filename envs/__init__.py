@@ -54,7 +54,12 @@ def make_single(name: str, backend: str | None = None, **kwargs: Any):
         raise ValueError(f"env={name!r} is a gymnasium env: it runs on the host (envs.gym_envs.make_gym, "
                          f"tqc_jax.host_loop), not as a JAX env")
     check_name(name)
-    return _REGISTRY[name](backend=backend, **kwargs)
+    try:
+        return _REGISTRY[name](backend=backend, **kwargs)
+    except TypeError as err:  # an `env.` option the env's constructor does not take
+        if not kwargs or "argument" not in str(err):
+            raise
+        raise ValueError(f"env options {sorted(kwargs)} are not all settings of env={name}: {err}") from err
 
 
 def make(name: str, num_envs: int, episode_length: int = 1000, backend: str | None = None,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import logging
 import math
 import os
@@ -75,25 +76,14 @@ def build(cfg: Any, train_env: bool = True):
     if train_cfg.n_step > env_cfg["episode_length"]:
         raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= env.episode_length="
                          f"{env_cfg['episode_length']} (a return cannot span more steps than an episode has)")
-    env = _make_env(env_cfg, train_cfg.num_envs, env_kw)
+    env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_device, shards = eval_placement(cfg.get("eval_device"), cfg.get("eval_shards", "auto"), eval_envs)
     with jax.default_device(eval_device):  # the eval env's arrays where it runs (None: the default device)
-        eval_env = _make_env(env_cfg, eval_envs // shards, env_kw)
+        eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
     trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
                            eval_device=eval_device, eval_shards=shards)
     return trainer, train_cfg, env
-
-
-def _make_env(env_cfg: dict, num_envs: int, env_kw: dict):
-    """`envs.make`, with an option the env does not take named as the `env.` key it came from."""
-    try:
-        return envs.make(env_cfg["name"], num_envs, **env_kw)
-    except TypeError as err:
-        if "argument" not in str(err) or not env_options(env_cfg):
-            raise
-        raise ValueError(f"env options {sorted(env_options(env_cfg))} are not all settings of env="
-                         f"{env_cfg['name']}: {err}") from err
 
 
 EVAL_DEVICES = (None, "cpu")
@@ -444,18 +434,13 @@ def check_run_settings(cfg: dict) -> None:
                      else "every action of the run is uniformly random"), flush=True)
 
 
-def known_keys() -> set[str]:
+@functools.cache
+def known_keys() -> frozenset[str]:
     """The top-level keys of configs/config.yaml (the only ones a run reads), and the env and algo groups."""
-    global _KNOWN_KEYS
-    if _KNOWN_KEYS is None:
-        from omegaconf import OmegaConf
+    from omegaconf import OmegaConf
 
-        root = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "config.yaml")
-        _KNOWN_KEYS = {k for k in root if k not in ("defaults", "hydra")} | {"env", "algo", "hydra"}
-    return _KNOWN_KEYS
-
-
-_KNOWN_KEYS: set[str] | None = None
+    root = OmegaConf.load(Path(__file__).resolve().parents[1] / "configs" / "config.yaml")
+    return frozenset(k for k in root if k not in ("defaults", "hydra")) | {"env", "algo", "hydra"}
 
 
 def rounding_notes(cfg: dict, per_iteration: int) -> list[str]:

@@ -55,10 +55,11 @@ class TrainConfig:
         for name, lo in (("num_envs", 1), ("unroll_length", 1), ("batch_size", 1), ("buffer_capacity", 1),
                          ("warmup_steps", 0), ("learning_starts", 0), ("scan_unroll", 1), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
-        _check_int("total_env_steps", self.total_env_steps, 1, 2**31)  # the state's env-step counter is int32
+        _check_int("total_env_steps", self.total_env_steps, 1)
         _check_int("seed", self.seed, 0, 2**32)  # jax.random.key keeps 32 bits: 2**32 would be seed 0 again
         per_iteration = self.num_envs * self.unroll_length
-        if math.ceil(self.total_env_steps / per_iteration) * per_iteration >= 2**31:  # whole iterations, rounded up
+        # the loop runs whole iterations, so the budget rounds up; the state's env-step counter is int32
+        if math.ceil(self.total_env_steps / per_iteration) * per_iteration >= 2**31:
             raise ValueError(f"total_env_steps={self.total_env_steps} is invalid: rounded up to whole iterations of "
                              f"num_envs x unroll_length = {per_iteration} it reaches 2**31, past the int32 counter")
         if self.buffer_capacity < per_iteration:
