@@ -1090,6 +1090,55 @@ def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, mo
     assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))
 
 
+@pytest.mark.parametrize("interrupted", [True, False])
+def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(tmp_path, monkeypatch, capsys,
+                                                                                interrupted):
+    """A terminal's Ctrl-C reaches the async env workers too. An eval worker idle in its pipe when the
+    signal came has ended, and the next eval step's send fails with BrokenPipeError (gymnasium 1.4, found in
+    CI): that is the interrupt, and the run checkpoints the step reached and stops as a Ctrl-C does. The
+    same error with no interrupt asked for is a real failure and is raised as it is."""
+    import os
+    import signal
+
+    import tqc_jax.host_loop as host_loop
+    from tqc_jax.checkpoint import latest
+
+    real_evaluate, evaluations = host_loop.evaluate, []
+
+    def evaluate(trainer, eval_env, agent_state, stats, seed):
+        evaluations.append(seed)
+
+        class EndedWorkers:  # the second evaluation's third step finds the workers gone
+            num_envs = eval_env.num_envs
+            calls = 0
+
+            def reset(self, seed):
+                return eval_env.reset(seed=seed)
+
+            def step(self, action):
+                self.calls += 1
+                if len(evaluations) == 2 and self.calls == 3:
+                    if interrupted:
+                        os.kill(os.getpid(), signal.SIGINT)  # the Ctrl-C the main process got with its workers
+                    raise BrokenPipeError(32, "Broken pipe")
+                return eval_env.step(action)
+
+        return real_evaluate(trainer, EndedWorkers(), agent_state, stats, seed)
+
+    monkeypatch.setattr(host_loop, "evaluate", evaluate)
+    cfg = _cfg(tmp_path, "ctrl_c", "total_env_steps=400", "warmup_steps=20", "eval_every=100",
+               "checkpoint_every=1000")
+    with pytest.raises(KeyboardInterrupt if interrupted else BrokenPipeError):
+        run(cfg)
+    assert len(evaluations) == 2 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    found = latest(tmp_path / "ctrl_c" / "checkpoints")
+    if not interrupted:
+        assert found is None  # no periodic checkpoint was due, and a failure is no interrupt
+        return
+    assert found[0] == evaluations[1] - (cfg.seed + 1)  # the second evaluation's env step (its seed adds it)
+    assert f"interrupted at env step {found[0]}: checkpoint" in capsys.readouterr().out
+
+
 def test_a_finished_host_run_resumed_unchanged_is_accepted_past_a_multiple_of_num_envs(tmp_path):
     """A host run's env_steps is the least lane's stored rows, so where envs reset its last vector step can end
     off a multiple of num_envs, past total_env_steps by up to num_envs - 1: LunarLander's 4 envs (seeded) end at

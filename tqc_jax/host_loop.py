@@ -780,11 +780,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         credit. Returns (the env step, whether this step learns, the batch size it learns at)."""
         nonlocal env_steps, credit
         t_a = time.perf_counter()
-        try:
-            step = env.step(action)
-        except Exception:
-            interrupt.check()  # a terminal's Ctrl-C also reaches async env workers, which then fail
-            raise
+        step = env.step(action)
         with np.errstate(over="ignore"):  # the reward as the buffer stores it: times reward_scale, in float32
             stored_reward = np.asarray(step["reward"] * hc.reward_scale, np.float32)
         for name, values in (("reward", stored_reward), ("observation", step["next_obs"])):  # before anything is stored
@@ -1018,8 +1014,18 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             run_scan_mode()
         else:
             run_step_mode()
-    except KeyboardInterrupt:
+    except BaseException as err:
+        if not isinstance(err, KeyboardInterrupt):
+            if not interrupt.requested:
+                raise
+            # a terminal's Ctrl-C reaches the async env workers too: one that ended fails the env call under way
+            # (a KeyboardInterrupt from its pipe, or a BrokenPipeError where it had ended before the call), in
+            # training or in an evaluation; the env steps are never inside a call that donates the state
+            print(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
+                  f"{type(err).__name__})", flush=True)
         save_on_interrupt(run_dir, current_state, cfg)
+        if not isinstance(err, KeyboardInterrupt):
+            raise KeyboardInterrupt from err
         raise
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()
