@@ -630,7 +630,7 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
     else:
         proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=300)
-    assert proc.returncode == 130  # the interrupt still ends the run, as a Ctrl-C does
+    assert proc.returncode == 130, out[-3000:]  # the interrupt still ends the run, as a Ctrl-C does
     assert "interrupted at env step" in out, out[-3000:]
     found = checkpoint.latest(run_dir / "checkpoints")
     assert found is not None and found[0] > 0  # the only checkpoint: the one the interrupt wrote
