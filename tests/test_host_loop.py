@@ -934,9 +934,9 @@ def test_pin_main_thread_gives_the_caller_a_core_of_its_own():
     import os
     import threading
 
-    from tqc_jax.host_loop import pin_main_thread
+    from tqc_jax.host_loop import pin_main_thread, thread_affinities
 
-    before = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")}
+    before = thread_affinities()
     cores = sorted(os.sched_getaffinity(0))
     try:
         if len(cores) < 2:
@@ -946,9 +946,9 @@ def test_pin_main_thread_gives_the_caller_a_core_of_its_own():
         got = pin_main_thread()
         assert got == {"main": cores[0], "others": cores[1:]}
         assert os.sched_getaffinity(threading.get_native_id()) == {cores[0]}
-        for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        for tid, mask in thread_affinities().items():
             if tid != threading.get_native_id():
-                assert os.sched_getaffinity(tid) == set(cores[1:])
+                assert mask == set(cores[1:])
     finally:
         for tid, mask in before.items():
             try:
@@ -990,7 +990,7 @@ def test_pin_thread_pins_during_the_run_and_restores_after(tmp_path, monkeypatch
     run(_cfg(tmp_path, "pin_scan", "total_env_steps=40", "warmup_steps=40", "eval_every=1000",
              "checkpoint_every=1000", "pin_thread=true", "host_scan_steps=8"))
     assert seen and all(s == {cores[0]} for s in seen)
-    assert all(os.sched_getaffinity(int(t)) == before for t in os.listdir("/proc/self/task"))
+    assert all(mask == before for mask in host_loop.thread_affinities().values())
     assert host_loop.resolve_pin("auto") is False  # this process's backend is the CPU
 
 
@@ -1095,8 +1095,9 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
                                                                                 interrupted):
     """A terminal's Ctrl-C reaches the async env workers too. An eval worker idle in its pipe when the
     signal came has ended, and the next eval step's send fails with BrokenPipeError (gymnasium 1.4, found in
-    CI): that is the interrupt, and the run checkpoints the step reached and stops as a Ctrl-C does. The
-    same error with no interrupt asked for is a real failure and is raised as it is."""
+    CI): that is the interrupt. The run keeps that row without its evaluation (a sync run's evaluation ends
+    before the loop reads the signal, and its row is written), checkpoints the step reached and stops as a
+    Ctrl-C does. The same error with no interrupt asked for is a real failure and is raised as it is."""
     import os
     import signal
 
@@ -1126,7 +1127,7 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
         return real_evaluate(trainer, EndedWorkers(), agent_state, stats, seed)
 
     monkeypatch.setattr(host_loop, "evaluate", evaluate)
-    cfg = _cfg(tmp_path, "ctrl_c", "total_env_steps=400", "warmup_steps=20", "eval_every=100",
+    cfg = _cfg(tmp_path, "ctrl_c", "total_env_steps=400", "warmup_steps=20", "batch_size=16", "eval_every=100",
                "checkpoint_every=1000")
     with pytest.raises(KeyboardInterrupt if interrupted else BrokenPipeError):
         run(cfg)
@@ -1137,6 +1138,9 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
         return
     assert found[0] == evaluations[1] - (cfg.seed + 1)  # the second evaluation's env step (its seed adds it)
     assert f"interrupted at env step {found[0]}: checkpoint" in capsys.readouterr().out
+    rows = list(csv.DictReader((tmp_path / "ctrl_c" / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [evaluations[0] - (cfg.seed + 1), found[0]]
+    assert rows[0]["eval_return_mean"] != "" and rows[1]["eval_return_mean"] == "" and rows[1]["critic_loss"] != ""
 
 
 def test_a_finished_host_run_resumed_unchanged_is_accepted_past_a_multiple_of_num_envs(tmp_path):

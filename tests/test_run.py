@@ -621,15 +621,20 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
     proc = subprocess.Popen([sys.executable, "-m", "tqc_jax.run", *args, f"run_dir={run_dir}"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=loop == "host-async")
-    deadline = time.time() + 400
-    while not (run_dir / "metrics.csv").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.5)  # a metrics row: training is under way
-    assert proc.poll() is None, proc.stdout.read()[-3000:]
-    if loop == "host-async":
-        os.killpg(proc.pid, signal.SIGINT)
-    else:
-        proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=300)
+    try:
+        deadline = time.time() + 400
+        while not (run_dir / "metrics.csv").exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.5)  # a metrics row: training is under way
+        assert proc.poll() is None, proc.stdout.read()[-3000:]
+        if loop == "host-async":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=300)
+    finally:  # a run that never stopped (it has a budget of 10^8 steps) must not take a core from the tests after
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL) if loop == "host-async" else proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, out[-3000:]  # the interrupt still ends the run, as a Ctrl-C does
     assert "interrupted at env step" in out, out[-3000:]
     found = checkpoint.latest(run_dir / "checkpoints")

@@ -520,6 +520,20 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 ASYNC_ACTION_COPY = True
 
 
+def thread_affinities() -> dict[int, set[int]]:
+    """Each live thread of this process: its id and the cores it may run on. A thread that ends between the
+    listing and its read (a compile's worker thread, say) is left out rather than raising."""
+    import os
+
+    found = {}
+    for t in os.listdir("/proc/self/task"):
+        try:
+            found[int(t)] = os.sched_getaffinity(int(t))
+        except OSError:  # ended meanwhile
+            pass
+    return found
+
+
 def pin_main_thread() -> dict:
     """The calling (Python) thread on one core of its own, every other thread of the process (JAX's runtime,
     once its client is up) on the remaining usable cores; threads created later inherit their creator's
@@ -767,8 +781,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     import os
     import threading
 
-    affinity = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")} if resolve_pin(
-        hc.pin_thread) else None
+    affinity = thread_affinities() if resolve_pin(hc.pin_thread) else None
     pinned = None
     if affinity is not None:
         pinned = pin_main_thread()
@@ -863,13 +876,20 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         agent_state, _, stats, _ = carry
         if env_steps >= next_eval or finished:
             t_e = time.perf_counter()
-            results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
-                                eval_seed + s + env_steps) for s in range(lanes)]
-            row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
-            row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
-            if lanes > 1:
-                row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
-            last_eval = row["eval_return_mean"]
+            try:
+                results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
+                                    eval_seed + s + env_steps) for s in range(lanes)]
+            except Exception:
+                if not interrupt.requested:
+                    raise
+                results = None  # the Ctrl-C ended the async eval workers: the row is kept without its evaluation,
+                # as a sync run's row (its evaluation ends before the loop reads the signal); the next step stops
+            if results is not None:
+                row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
+                row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
+                if lanes > 1:
+                    row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
+                last_eval = row["eval_return_mean"]
             next_eval = (env_steps // eval_every + 1) * eval_every
         _append_csv(csv_path, row)
         if writer is not None:
