@@ -10,6 +10,14 @@ from tqc_jax import losses
 rng = np.random.default_rng(0)
 
 
+@pytest.fixture(autouse=True)
+def _fresh_rng():
+    """Each test draws from its own seeded generator, so its inputs do not depend on which tests of this module
+    ran before it in the same xdist worker (worksteal splits the module differently from run to run)."""
+    global rng
+    rng = np.random.default_rng(0)
+
+
 def np_quantile_huber(theta, y, kappa):
     """L = 1/(B·N·M·K) Σ_b Σ_n Σ_m Σ_i |τ_m − 1{u<0}| H_κ(u), u = y_bi − θ_bnm; written with loops."""
     B, N, M = theta.shape
