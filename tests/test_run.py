@@ -77,7 +77,7 @@ def test_a_second_seed_loads_the_first_runs_compiled_programs(tmp_path):
     assert runs[0][-1]["critic_loss"] != runs[1][-1]["critic_loss"]  # and it did train, on its own seed
 
 
-def test_cli_resume_uses_the_runs_own_config(tmp_path):
+def test_cli_resume_uses_the_runs_own_config(tmp_path, monkeypatch):
     run_dir = tmp_path / "r"
     small = [o for o in TINY if not o.startswith("total_env_steps")] + ["total_env_steps=256", "eval_every=256",
                                                                          "checkpoint_every=256"]
@@ -101,8 +101,15 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path):
         with pytest.raises(ValueError, match=message):
             resume_config(run_dir, [override])
     resume_config(run_dir, ["num_envs=8", "total_env_steps=1024"])  # the same value is no change
+    def no_compile(*args, **kwargs):
+        raise AssertionError("compiled before the resume was refused")
+
+    monkeypatch.setattr("tqc_jax.run.compile_concurrently", no_compile)  # refused before anything compiles
     with pytest.raises(ValueError, match=r"its checkpoint is at env step 512, past total_env_steps=256"):
         run(resume_config(run_dir, ["total_env_steps=256"]))
+    with pytest.raises(ValueError, match=r"resume='.*empty': no checkpoint in"):
+        run(resume_config(run_dir, []) | {"resume": str(tmp_path / "empty")})
+    assert not (tmp_path / "empty").exists()  # and nothing was written for it
 
 
 def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_path):

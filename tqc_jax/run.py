@@ -301,14 +301,7 @@ def run(cfg: Any) -> Path:
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
     trainer, train_cfg, env = build(cfg)
     _check_buffer_fits(train_cfg, env.observation_size, env.action_size)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        _write_config(run_dir / "config.yaml", cfg)
-    key = initial_key(train_cfg)
-    if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
-        trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
-    state = trainer.init(key)
-    if resume:
+    if resume:  # checked before anything compiles (a failed run would leave the evaluate compile running)
         found = checkpoint.latest(run_dir / "checkpoints")
         if found is None:
             raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
@@ -323,6 +316,14 @@ def run(cfg: Any) -> Path:
         if at > last:
             raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
                              f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _write_config(run_dir / "config.yaml", cfg)
+    key = initial_key(train_cfg)
+    if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
+        trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
+    state = trainer.init(key)
+    if resume:
         state = restore_state(found[1], state, cfg)
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
