@@ -218,6 +218,23 @@ def test_a_run_that_never_updates_or_acts_says_so_at_the_start(tmp_path, capsys)
     assert rows and all(float(r["learning"]) == 0 for r in rows)
 
 
+def test_tqc_only_keys_under_sac_are_named_in_a_note(capsys):
+    """algo=sac reads no quantile settings: the ant preset's n_dropped_per_critic and a command line's
+    n_quantiles are named as unread, not silently dropped; under algo=tqc nothing is said."""
+    from hydra import compose, initialize_config_dir
+
+    from tqc_jax.run import _as_dict, check_run_settings
+
+    for algo, expected in (("sac", "note: algo=sac does not read algo.n_dropped_per_critic=2, algo.n_quantiles=50"),
+                           ("tqc", None)):
+        with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+            cfg = compose("config", overrides=["env=ant", f"algo={algo}", "+algo.n_quantiles=50" if algo == "sac"
+                                               else "algo.n_quantiles=50"])
+        check_run_settings(_as_dict(cfg))
+        out = capsys.readouterr().out
+        assert (expected in out) if expected else "algo=sac does not read" not in out
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)

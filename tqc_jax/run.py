@@ -407,7 +407,8 @@ def check_run_settings(cfg: dict) -> None:
     """The run-level keys, before anything is built or written: eval_every and checkpoint_every integers >= 1,
     progress and checkpoint_buffer true/false, compilation_cache a path or null, no top-level key the configs do
     not define (a `+key=...` nothing reads), and a note where learning_starts or warmup_steps cover the run (on
-    device the last iteration may pass total_env_steps, which the note does not count on)."""
+    device the last iteration may pass total_env_steps, which the note does not count on), and one naming the
+    TQC-only algo keys that an algo=sac run does not read."""
     from tqc_jax.config import _check_int
 
     for key, lo in _RUN_INTS:
@@ -433,6 +434,11 @@ def check_run_settings(cfg: dict) -> None:
             print(f"note: {key}={value:,} {'>' if key == 'learning_starts' else '>='} total_env_steps={total:,}: "
                   + ("no update will run (the run only collects)" if key == "learning_starts"
                      else "every action of the run is uniformly random"), flush=True)
+    algo = cfg.get("algo") or {}
+    ignored = sorted(_TQC_ONLY & set(algo)) if algo.get("name") == "sac" else []
+    if ignored:  # not an error: the env presets tune them for algo=tqc and stay usable with algo=sac
+        print(f"note: algo=sac does not read {', '.join(f'algo.{k}={algo[k]}' for k in ignored)} (settings of TQC's "
+              "quantile critics, from the env preset or the command line)", flush=True)
 
 
 @functools.cache
