@@ -1062,9 +1062,14 @@ def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_p
         host_loop.HostConfig(host_scan_steps=4, train_freq=2)
 
 
-def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, monkeypatch):
+@pytest.mark.parametrize("signalled", [False, True])
+def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, monkeypatch, capsys, signalled):
     """The 30th vector step's reward of env 1 is NaN: the run stops at once, naming that step's env step and
-    the quantity, before the row is stored; the last checkpoint kept is from before it and its policy loads."""
+    the quantity, before the row is stored; the last checkpoint kept is from before it and its policy loads.
+    signalled: a Ctrl-C came in the same step; the fault is still the fault, not an interrupt to checkpoint."""
+    import os
+    import signal
+
     from tqc_jax import load_policy
     from tqc_jax.checkpoint import latest
     from tqc_jax.run import NonFiniteError
@@ -1079,12 +1084,15 @@ def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, mo
         if seen["calls"] == 30:
             out["reward"] = out["reward"].copy()
             out["reward"][1] = np.nan
+            if signalled:
+                os.kill(os.getpid(), signal.SIGINT)
         return out
 
     monkeypatch.setattr(GymVectorEnv, "step", nan_reward)
     with pytest.raises(NonFiniteError) as err:
         run(_cfg(tmp_path, "nan", "total_env_steps=200", "warmup_steps=20", "eval_every=1000", "checkpoint_every=10"))
     assert seen["calls"] == 30 and str(err.value) == f"non-finite reward at env step {seen['valid']}; the run stopped"
+    assert "interrupt" not in capsys.readouterr().out
     step, path = latest(tmp_path / "nan" / "checkpoints")
     assert 0 < step < seen["valid"]
     assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))

@@ -520,6 +520,12 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
 ASYNC_ACTION_COPY = True
 
 
+# what an env call raises once the async env's worker processes have ended (a signal to the process group, e.g.
+# a terminal's Ctrl-C or a scheduler's SIGTERM, reaches them too): BrokenPipeError or ConnectionResetError on a
+# send, EOFError on a receive
+ENDED_WORKER_ERRORS = (OSError, EOFError)
+
+
 def thread_affinities() -> dict[int, set[int]]:
     """Each live thread of this process: its id and the cores it may run on. A thread that ends between the
     listing and its read (a compile's worker thread, say) is left out rather than raising."""
@@ -879,7 +885,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             try:
                 results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
                                     eval_seed + s + env_steps) for s in range(lanes)]
-            except Exception:
+            except ENDED_WORKER_ERRORS:
                 if not interrupt.requested:
                     raise
                 results = None  # the Ctrl-C ended the async eval workers: the row is kept without its evaluation,
@@ -1034,13 +1040,14 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             run_scan_mode()
         else:
             run_step_mode()
-    except BaseException as err:
+    except (KeyboardInterrupt, *ENDED_WORKER_ERRORS) as err:
         if not isinstance(err, KeyboardInterrupt):
             if not interrupt.requested:
                 raise
             # a terminal's Ctrl-C reaches the async env workers too: one that ended fails the env call under way
             # (a KeyboardInterrupt from its pipe, or a BrokenPipeError where it had ended before the call), in
-            # training or in an evaluation; the env steps are never inside a call that donates the state
+            # training or in an evaluation; the env steps are never inside a call that donates the state. Any
+            # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
             print(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
                   f"{type(err).__name__})", flush=True)
         save_on_interrupt(run_dir, current_state, cfg)
