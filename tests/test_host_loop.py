@@ -1098,19 +1098,27 @@ def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, mo
     assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "nan")(np.zeros((1, 3), np.float32)))))
 
 
-@pytest.mark.parametrize("interrupted", [True, False])
-def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(tmp_path, monkeypatch, capsys,
-                                                                                interrupted):
+@pytest.mark.parametrize("case", ["mid-run", "last-row", "stdout-gone", "fault"])
+def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(tmp_path, monkeypatch, capsys, case):
     """A terminal's Ctrl-C reaches the async env workers too. An eval worker idle in its pipe when the
     signal came has ended, and the next eval step's send fails with BrokenPipeError (gymnasium 1.4, found in
     CI): that is the interrupt. The run keeps that row without its evaluation (a sync run's evaluation ends
     before the loop reads the signal, and its row is written), checkpoints the step reached and stops as a
-    Ctrl-C does. The same error with no interrupt asked for is a real failure and is raised as it is."""
+    Ctrl-C does, also where that row was the run's last (last-row) and where the same Ctrl-C ended the reader
+    of its stdout, a `| tee` (stdout-gone). The same error with no interrupt asked for is a real failure and
+    is raised as it is (fault)."""
     import os
     import signal
 
     import tqc_jax.host_loop as host_loop
     from tqc_jax.checkpoint import latest
+
+    class Gone:  # a stdout whose reader has ended
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
 
     real_evaluate, evaluations = host_loop.evaluate, []
 
@@ -1127,25 +1135,29 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
             def step(self, action):
                 self.calls += 1
                 if len(evaluations) == 2 and self.calls == 3:
-                    if interrupted:
+                    if case != "fault":
                         os.kill(os.getpid(), signal.SIGINT)  # the Ctrl-C the main process got with its workers
+                    if case == "stdout-gone":
+                        monkeypatch.setattr(sys, "stdout", Gone())
                     raise BrokenPipeError(32, "Broken pipe")
                 return eval_env.step(action)
 
         return real_evaluate(trainer, EndedWorkers(), agent_state, stats, seed)
 
     monkeypatch.setattr(host_loop, "evaluate", evaluate)
-    cfg = _cfg(tmp_path, "ctrl_c", "total_env_steps=400", "warmup_steps=20", "batch_size=16", "eval_every=100",
-               "checkpoint_every=1000")
-    with pytest.raises(KeyboardInterrupt if interrupted else BrokenPipeError):
+    cfg = _cfg(tmp_path, "ctrl_c", f"total_env_steps={200 if case == 'last-row' else 400}", "warmup_steps=20",
+               "batch_size=16", "eval_every=100", "checkpoint_every=1000")
+    with pytest.raises(BrokenPipeError if case == "fault" else KeyboardInterrupt):
         run(cfg)
+    monkeypatch.undo()  # stdout back
     assert len(evaluations) == 2 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
     found = latest(tmp_path / "ctrl_c" / "checkpoints")
-    if not interrupted:
+    if case == "fault":
         assert found is None  # no periodic checkpoint was due, and a failure is no interrupt
         return
     assert found[0] == evaluations[1] - (cfg.seed + 1)  # the second evaluation's env step (its seed adds it)
-    assert f"interrupted at env step {found[0]}: checkpoint" in capsys.readouterr().out
+    if case != "stdout-gone":
+        assert f"interrupted at env step {found[0]}: checkpoint" in capsys.readouterr().out
     rows = list(csv.DictReader((tmp_path / "ctrl_c" / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [evaluations[0] - (cfg.seed + 1), found[0]]
     assert rows[0]["eval_return_mean"] != "" and rows[1]["eval_return_mean"] == "" and rows[1]["critic_loss"] != ""

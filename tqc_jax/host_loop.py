@@ -522,8 +522,8 @@ ASYNC_ACTION_COPY = True
 
 # what an env call raises once the async env's worker processes have ended (a signal to the process group, e.g.
 # a terminal's Ctrl-C or a scheduler's SIGTERM, reaches them too): BrokenPipeError or ConnectionResetError on a
-# send, EOFError on a receive
-ENDED_WORKER_ERRORS = (OSError, EOFError)
+# send, EOFError on a receive. Not every OSError: a full disk in the same step is a fault, and is raised as one
+ENDED_WORKER_ERRORS = (ConnectionError, EOFError)
 
 
 def thread_affinities() -> dict[int, set[int]]:
@@ -688,7 +688,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     from pathlib import Path
 
     from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _steps_at_most,
-                             _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
+                             _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
                              save_on_interrupt, save_state)
 
     run_dir = Path(run_dir)
@@ -880,6 +880,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                          f"{bad}; the run stopped")
         _check_finite(env_steps, row, obs)
         agent_state, _, stats, _ = carry
+        eval_ended = False
         if env_steps >= next_eval or finished:
             t_e = time.perf_counter()
             try:
@@ -888,8 +889,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             except ENDED_WORKER_ERRORS:
                 if not interrupt.requested:
                     raise
-                results = None  # the Ctrl-C ended the async eval workers: the row is kept without its evaluation,
-                # as a sync run's row (its evaluation ends before the loop reads the signal); the next step stops
+                # the Ctrl-C ended the async eval workers: the row is kept without its evaluation, as a sync run's
+                # row (its evaluation ends before the loop reads the signal), and the run stops after the row
+                results, eval_ended = None, True
             if results is not None:
                 row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
                 row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
@@ -909,6 +911,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         if progress is not None:
             progress.show(env_steps, last_eval, newline=True)
         t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
+        if eval_ended:  # here too where this was the run's last row: the run was interrupted, not finished
+            interrupt.check()
 
     def report_stop() -> None:
         means = ", ".join(f"{np.mean(r_):.1f}" for r_ in recent)
@@ -1048,8 +1052,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             # (a KeyboardInterrupt from its pipe, or a BrokenPipeError where it had ended before the call), in
             # training or in an evaluation; the env steps are never inside a call that donates the state. Any
             # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
-            print(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
-                  f"{type(err).__name__})", flush=True)
+            _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
+                 f"{type(err).__name__}: {err})")
         save_on_interrupt(run_dir, current_state, cfg)
         if not isinstance(err, KeyboardInterrupt):
             raise KeyboardInterrupt from err
@@ -1070,6 +1074,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             try:
                 e.close()
             except Exception as err:  # noqa: BLE001 - must not replace the run's own outcome
-                print(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}", flush=True)
+                _say(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}")
     print(f"compiled {compiled_programs()} programs (batch sizes used: {trainer.compiled_batch_sizes()})", flush=True)
     _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)

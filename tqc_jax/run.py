@@ -645,7 +645,7 @@ class DeferredInterrupt:
 
     def check(self) -> None:
         if self.requested:
-            print("\ninterrupt: stopping here with a checkpoint (a second signal stops at once)", flush=True)
+            _say("\ninterrupt: stopping here with a checkpoint (a second signal stops at once)")
             raise KeyboardInterrupt
 
     def restore(self) -> None:
@@ -654,6 +654,14 @@ class DeferredInterrupt:
 
         for number, handler in self._previous.items():
             signal.signal(number, handler)
+
+
+def _say(message: str) -> None:
+    """A print that a reader gone with the same Ctrl-C (a `| tee`) cannot turn into a failure."""
+    try:
+        print(message, flush=True)
+    except OSError:
+        pass
 
 
 def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict) -> None:
@@ -665,11 +673,11 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
         path = run_dir / "checkpoints" / f"step_{int(step)}"
         if not path.exists():  # one there holds this very state (written just before, or resumed from):
             path = save_state(run_dir / "checkpoints", step, state, cfg)  # never delete it to rewrite it
-        print(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}", flush=True)
+        _say(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}")
     except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
         found = checkpoint.latest(run_dir / "checkpoints")
-        print(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
-              f"the last checkpoint is {found[1] if found else 'none'}", flush=True)
+        _say(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
+             f"the last checkpoint is {found[1] if found else 'none'}")
 
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
