@@ -620,6 +620,30 @@ def test_metrics_csv_stays_aligned_when_later_rows_bring_new_columns(tmp_path):
     assert np.isfinite(float(rows[1]["critic_loss"]))
 
 
+def test_an_interrupt_does_not_checkpoint_a_state_gone_non_finite_since_the_last_row(tmp_path, capsys):
+    """Losses and parameters are checked at logging points; a Ctrl-C between two of them may find the networks
+    (or the normaliser) gone NaN meanwhile. That state is not saved over the last good checkpoint: a resume
+    continues from the last good one. A finite state is saved, a typed key among its leaves notwithstanding."""
+    from typing import NamedTuple
+
+    from tqc_jax import checkpoint
+    from tqc_jax.run import save_on_interrupt
+
+    class State(NamedTuple):
+        agent: dict
+        obs_stats: dict
+        buffer: None = None
+
+    good = State({"w": jnp.ones(3), "key": jax.random.key(0), "count": jnp.int32(4)}, {"mean": jnp.zeros(2)})
+    save_on_interrupt(tmp_path, lambda: (8, good), {})
+    assert checkpoint.latest(tmp_path / "checkpoints")[0] == 8
+    for bad in (good._replace(agent={**good.agent, "w": jnp.array([1.0, jnp.nan, 1.0])}),
+                good._replace(obs_stats={"mean": jnp.array([jnp.inf, 0.0])})):
+        save_on_interrupt(tmp_path, lambda: (16, bad), {})
+        assert checkpoint.latest(tmp_path / "checkpoints")[0] == 8  # the good one stays the latest
+        assert "holds a non-finite parameter or normaliser value" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("loop", ["on-device", "host", "host-async", "host-scan"])
 def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(tmp_path, loop):
     """SIGINT (Ctrl-C) mid-run: the state reached is checkpointed, though no periodic checkpoint is due.

@@ -667,17 +667,32 @@ def _say(message: str) -> None:
 def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict) -> None:
     """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
     second, immediate interrupt can fall inside a call that donated the state; then the last
-    periodic checkpoint is the one to resume from."""
+    periodic checkpoint is the one to resume from. A state whose networks or normaliser went non-finite
+    since the last logging point is not saved: the last good checkpoint stays the latest."""
     try:
         step, state = current()
         path = run_dir / "checkpoints" / f"step_{int(step)}"
         if not path.exists():  # one there holds this very state (written just before, or resumed from):
+            if not _learned_state_finite(state):  # gone non-finite since the last logging point, which checks it
+                found = checkpoint.latest(run_dir / "checkpoints")
+                _say(f"interrupted at env step {step}: the state reached holds a non-finite parameter or "
+                     f"normaliser value (since the last logging point), so it is not checkpointed; the last "
+                     f"checkpoint is {found[1] if found else 'none'}")
+                return
             path = save_state(run_dir / "checkpoints", step, state, cfg)  # never delete it to rewrite it
         _say(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}")
     except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
         found = checkpoint.latest(run_dir / "checkpoints")
         _say(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
              f"the last checkpoint is {found[1] if found else 'none'}")
+
+
+def _learned_state_finite(state: Any) -> bool:
+    """Whether the agent (networks, targets, temperature, optimiser moments) and the observation normaliser of a
+    training state hold only finite values; one reduction on the state's device, the buffer left out."""
+    leaves = [x for x in jax.tree.leaves((state.agent, state.obs_stats))
+              if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
+    return bool(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))) if leaves else True
 
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
