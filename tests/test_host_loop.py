@@ -155,7 +155,7 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     assert made[1:] == [dict(num_envs=2, closed=True)]  # episodes=2 eval envs, not the run's 2 training ones
 
 
-def test_resume_continues_the_episode_count_and_the_metrics(tmp_path):
+def test_resume_continues_the_episode_count_and_the_metrics(tmp_path, monkeypatch):
     """The newest checkpoint removed, as a run killed hard after writing rows past its last checkpoint
     leaves it: the resume continues from the older one and drops the rows written after it, so the
     episode numbers and the metrics' steps do not repeat."""
@@ -190,6 +190,12 @@ def test_resume_continues_the_episode_count_and_the_metrics(tmp_path):
     updates = [int(r["updates"]) for r in metrics]
     assert updates == sorted(updates) and updates[-1] > max(u for s, u in zip(steps, updates) if s <= 300) > 0
     assert int(metrics[-1]["episodes"]) == numbers[-1]
+    # a refused resume (its checkpoint is past the budget) closes the simulators it had built, train and eval
+    closed, real_close = [], GymVectorEnv.close
+    monkeypatch.setattr(GymVectorEnv, "close", lambda self: (closed.append(self), real_close(self))[1])
+    with pytest.raises(ValueError, match="past total_env_steps=100"):
+        run(resume_config(first, ["total_env_steps=100"]))
+    assert len(closed) == 2 and closed[0] is not closed[1]
 
 
 def _random_pendulum_return(episodes=10):

@@ -281,6 +281,31 @@ def use_compilation_cache(path: str | None) -> None:
         jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; least recently used go first
 
 
+def _check_built_run(cfg: dict, train_cfg: Any, env: Any, run_dir: Path) -> tuple[int, Path] | None:
+    """What is checked once the run is built and before anything compiles or is written (a refused run must
+    leave no compile running and no directory): the buffer fits the device; a resume's checkpoint exists and
+    its step is within the budget. Returns that checkpoint (step, path), None for a fresh run."""
+    _check_buffer_fits(train_cfg, env.observation_size, env.action_size)
+    resume = cfg.get("resume")
+    if not resume:
+        return None
+    found = checkpoint.latest(run_dir / "checkpoints")
+    if found is None:
+        raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
+    at = found[0]
+    # the last step may pass total_env_steps: on device up to a whole iteration; on the host by up to a vector
+    # step's rows (its env_steps is the least lane's count, so not a multiple of num_envs where envs reset)
+    if isinstance(train_cfg, TrainConfig):
+        per = train_cfg.env_steps_per_iteration
+        last = math.ceil(train_cfg.total_env_steps / per) * per
+    else:
+        last = train_cfg.total_env_steps + train_cfg.num_envs * train_cfg.num_seeds - 1
+    if at > last:
+        raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
+                         f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
+    return found
+
+
 def run(cfg: Any) -> Path:
     """Train as `cfg` says; return the run directory.
 
@@ -300,31 +325,22 @@ def run(cfg: Any) -> Path:
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
     trainer, train_cfg, env = build(cfg)
-    _check_buffer_fits(train_cfg, env.observation_size, env.action_size)
-    if resume:  # checked before anything compiles (a failed run would leave the evaluate compile running)
-        found = checkpoint.latest(run_dir / "checkpoints")
-        if found is None:
-            raise ValueError(f"resume={resume!r}: no checkpoint in {run_dir / 'checkpoints'}")
-        at = found[0]
-        # the last step may pass total_env_steps: on device up to a whole iteration; on the host by up to a vector
-        # step's rows (its env_steps is the least lane's count, so not a multiple of num_envs where envs reset)
-        if isinstance(train_cfg, TrainConfig):
-            per = train_cfg.env_steps_per_iteration
-            last = math.ceil(train_cfg.total_env_steps / per) * per
-        else:
-            last = train_cfg.total_env_steps + train_cfg.num_envs * train_cfg.num_seeds - 1
-        if at > last:
-            raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
-                             f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        _write_config(run_dir / "config.yaml", cfg)
-    key = initial_key(train_cfg)
-    if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
-        trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
-    state = trainer.init(key)
-    if resume:
-        state = restore_state(found[1], state, cfg)
+    try:
+        found = _check_built_run(cfg, train_cfg, env, run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            _write_config(run_dir / "config.yaml", cfg)
+        key = initial_key(train_cfg)
+        if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
+            trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
+        state = trainer.init(key)
+        if resume:
+            state = restore_state(found[1], state, cfg)
+    except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
+        if getattr(env, "is_host", False):  # host_loop.run on, its own `finally` closes them
+            env.close()
+        close_envs(trainer)
+        raise
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
         return run_dir
