@@ -891,8 +891,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                     raise
                 # the Ctrl-C ended the async eval workers: the row is kept without its evaluation, as a sync run's
                 # row (its evaluation ends before the loop reads the signal), and the run stops after the row
-                results, eval_ended = None, True
-            if results is not None:
+                eval_ended = True
+            if not eval_ended:
                 row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
                 row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
                 if lanes > 1:
@@ -1044,20 +1044,20 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             run_scan_mode()
         else:
             run_step_mode()
-    except (KeyboardInterrupt, *ENDED_WORKER_ERRORS) as err:
-        if not isinstance(err, KeyboardInterrupt):
-            if not interrupt.requested:
-                raise
-            # a terminal's Ctrl-C reaches the async env workers too: one that ended fails the env call under way
-            # (a KeyboardInterrupt from its pipe, or a BrokenPipeError where it had ended before the call), in
-            # training or in an evaluation; the env steps are never inside a call that donates the state. Any
-            # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
-            _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
-                 f"{type(err).__name__}: {err})")
+    except KeyboardInterrupt:
         save_on_interrupt(run_dir, current_state, cfg)
-        if not isinstance(err, KeyboardInterrupt):
-            raise KeyboardInterrupt from err
         raise
+    except ENDED_WORKER_ERRORS as err:
+        if not interrupt.requested:
+            raise
+        # a terminal's Ctrl-C reaches the async env workers too: one that ended fails the env call under way
+        # (a KeyboardInterrupt from its pipe, or a BrokenPipeError where it had ended before the call), in
+        # training or in an evaluation; the env steps are never inside a call that donates the state. Any
+        # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
+        _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
+             f"{type(err).__name__}: {err})")
+        save_on_interrupt(run_dir, current_state, cfg)
+        raise KeyboardInterrupt from err
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()
         if affinity is not None:  # every thread's cores as before the run; one started meanwhile (it inherited

@@ -337,9 +337,7 @@ def run(cfg: Any) -> Path:
         if resume:
             state = restore_state(found[1], state, cfg)
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
-        if getattr(env, "is_host", False):  # host_loop.run on, its own `finally` closes them
-            env.close()
-        close_envs(trainer)
+        close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
         raise
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
@@ -705,7 +703,8 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
 
 def _learned_state_finite(state: Any) -> bool:
     """Whether the agent (networks, targets, temperature, optimiser moments) and the observation normaliser of a
-    training state hold only finite values; one reduction on the state's device, the buffer left out."""
+    training state hold only finite values, checked on the state's device (one value comes back); the buffer is
+    left out."""
     leaves = [x for x in jax.tree.leaves((state.agent, state.obs_stats))
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
     return bool(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))) if leaves else True
@@ -848,12 +847,12 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
     return found[0], loaded
 
 
-def close_envs(trainer: Any) -> None:
-    """Close a host trainer's gymnasium eval env (its simulators, processes where async); on-device trainers
-    hold none."""
-    eval_env = getattr(trainer, "eval_env", None)
-    if eval_env is not None:
-        eval_env.close()
+def close_envs(trainer: Any, env: Any = None) -> None:
+    """Close a host trainer's gymnasium eval env and, where given, its training env (their simulators,
+    processes where async); on-device trainers and envs hold none."""
+    for e in (getattr(trainer, "eval_env", None), env if getattr(env, "is_host", False) else None):
+        if e is not None:
+            e.close()
 
 
 def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
