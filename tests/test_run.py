@@ -90,7 +90,16 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path, monkeypatch):
     assert again.returncode == 0, again.stderr[-3000:]
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [256, 512]
+    from omegaconf import OmegaConf
+
     from tqc_jax.run import resume_config
+
+    # the resume's larger budget is now the run's: config.yaml says so (the next plain resume, evaluate and
+    # load_policy read it), the config before is kept, and the note names the change
+    assert "total_env_steps: 256 -> 512" in again.stdout, again.stdout[-2000:]
+    now, before = (OmegaConf.load(run_dir / name) for name in ("config.yaml", "config_before_step_256.yaml"))
+    assert (now.total_env_steps, before.total_env_steps, now.resume, now.num_envs) == (512, 256, None, 8)
+    assert resume_config(run_dir, [])["total_env_steps"] == 512
 
     with pytest.raises(ValueError, match="continues that run's own env"):
         resume_config(run_dir, ["env=ant"])
@@ -138,6 +147,16 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
         resume_config(host, ["num_seeds=2"])
     with pytest.raises(ValueError, match=r"algo.n_critics=3 differs from the run's algo.n_critics=2"):
         resume_config(host, ["algo.n_critics=3"])
+    # networks trained on normalised observations cannot be fed raw ones (nor the other way), in either loop
+    for d in (device, host):
+        with pytest.raises(ValueError, match=r"normalize_obs=False differs from the run's normalize_obs=True: "
+                                             r"the checkpoint's networks were trained on"):
+            resume_config(saved(f"{d.name}_norm", "pendulum" if d is device else "gym", normalize_obs=True),
+                          ["normalize_obs=false"])
+    # the on-device state holds n_step - 1 steps of window per env; the host loop's rows each carry their own γ^k
+    with pytest.raises(ValueError, match=r"n_step=3 differs from the run's n_step=1: the checkpoint's state holds"):
+        resume_config(saved("device_n", "pendulum", n_step=1), ["n_step=3"])
+    assert resume_config(saved("host_n", "gym", n_step=1), ["n_step=3"])["n_step"] == 3
 
 
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):

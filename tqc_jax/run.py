@@ -336,6 +336,7 @@ def run(cfg: Any) -> Path:
         state = trainer.init(key)
         if resume:
             state = restore_state(found[1], state, cfg)
+            _record_resume_config(run_dir, cfg, found[0])
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
         close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
         raise
@@ -747,6 +748,35 @@ def _write_config(path: Path, cfg: dict) -> None:
     path.write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
 
 
+def _changed_settings(before: Any, after: Any, prefix: str = "") -> list[str]:
+    """`key: old -> new` for each setting (dotted key) whose value differs between two config dicts."""
+    if not (isinstance(before, dict) and isinstance(after, dict)):
+        return [] if before == after else [f"{prefix}: {_plain(before)!r} -> {_plain(after)!r}"]
+    return [line for key in sorted(set(before) | set(after), key=str)
+            for line in _changed_settings(before.get(key), after.get(key), f"{prefix}{key}" if not prefix
+                                          else f"{prefix}.{key}")]
+
+
+def _record_resume_config(run_dir: Path, cfg: dict, at: int) -> None:
+    """A resume that changes settings (a larger total_env_steps, say) writes them into the run's config.yaml,
+    so the next `resume=RUN_DIR`, `evaluate` and `load_policy` read what the run now is; the config before is
+    kept as config_before_step_<at>.yaml (the first one kept where a resume at that step ran before)."""
+    from omegaconf import OmegaConf
+
+    path = run_dir / "config.yaml"
+    saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True) if path.exists() else None
+    now = OmegaConf.to_container(OmegaConf.create({**cfg, "resume": (saved or {}).get("resume")}), resolve=True)
+    changed = _changed_settings(saved, now) if saved is not None else ["(no config.yaml before)"]
+    if not changed:
+        return
+    kept = run_dir / f"config_before_step_{at}.yaml"
+    if saved is not None and not kept.exists():
+        path.replace(kept)
+    _write_config(path, now)
+    print(f"resume: config.yaml now holds this resume's settings ({'; '.join(changed)})"
+          + (f"; the run's config before is {kept.name}" if saved is not None else ""), flush=True)
+
+
 def _append_csv(path: Path, row: dict) -> None:
     """Append `row` under the file's header. A row with columns the header lacks (the first eval after
     checkpoint-only rows, a run resumed by a newer version) rewrites the file with the wider header,
@@ -936,14 +966,18 @@ def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
     saved = OmegaConf.load(path)
     cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
     host = gym_envs.is_gym(OmegaConf.select(saved, "env.name"))
-    for key in _STATE_SHAPE_KEYS:
+    fixed = {key: "the checkpoint's state has the run's shapes" for key in _STATE_SHAPE_KEYS}
+    fixed["normalize_obs"] = "the checkpoint's networks were trained on the observations as the run fed them"
+    if not host:  # the host loop packs n-step rows on the host; each stored row carries its own γ^k, so mixed is sound
+        fixed["n_step"] = "the checkpoint's state holds the run's n-step windows"
+    for key, why in fixed.items():
         if (key == "num_envs" and host) or (key == "buffer_capacity" and not OmegaConf.select(cfg, "checkpoint_buffer",
                                                                                               default=True)):
             continue  # a host run's checkpoint holds no env states; a buffer-less one restores no buffer
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before != after:
-            raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: the "
-                             f"checkpoint's state has the run's shapes, so a resume cannot change {key}")
+            raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
+                             f"so a resume cannot change {key}")
     cfg.resume = str(run_dir)
     return OmegaConf.to_container(cfg, resolve=True)
 
