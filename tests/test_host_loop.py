@@ -474,6 +474,7 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
         run(resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"]))
     with pytest.raises(ValueError, match=r"num_seeds=3 differs from the run's num_seeds=2: .*a resume cannot change"):
         run(resume_config(copy, ["num_seeds=3", "total_env_steps=1000"]))
+    assert not list(copy.glob("config_before_step_*.yaml"))  # a refused resume records none of its overrides
     run(resume_config(copy, ["total_env_steps=1000"]))
     rows = list(csv.DictReader((copy / "episodes.csv").open()))
     for seed in (3, 4):
@@ -1288,3 +1289,4 @@ def test_a_resume_without_the_buffer_refills_it_before_updating(tmp_path):
             assert after[0][1] > at_checkpoint
     with pytest.raises(ValueError, match=r"resume_refill_steps=-1 is invalid: must be null .* or an integer >= 0"):
         run(resume_config(first, ["total_env_steps=600", "resume_refill_steps=-1"]))
+    assert not list(first.glob("config_before_step_*.yaml"))  # refused before its overrides were recorded

@@ -669,6 +669,20 @@ def env_seeds(cfg: HostConfig, episodes: np.ndarray) -> int | list[int]:
     return [cfg.seed + s + 7919 * int(episodes[s]) + i for s in range(cfg.num_seeds) for i in range(cfg.num_envs)]
 
 
+def check_state(trainer: HostTrainer, env, state: HostState) -> None:
+    """Refuse a training env of the wrong size, and a config whose lane_hparams contradict the (restored)
+    state: a resume keeps the checkpoint's settings."""
+    hc = trainer.cfg
+    lanes, n = hc.num_seeds, hc.num_envs
+    if getattr(env, "num_envs", lanes * n) != lanes * n:
+        raise ValueError(f"the env has {env.num_envs} envs; num_seeds={lanes} x num_envs={n} needs {lanes * n}")
+    for k_, values in hc.lane_hparams or ():
+        restored = np.asarray(getattr(state.agent.hparams, k_), np.float64).reshape(-1)
+        if restored.shape != (lanes,) or not np.allclose(restored, values, rtol=1e-6):
+            raise ValueError(f"lane_hparams.{k_}={list(values)} contradicts the state being continued, which has "
+                             f"{restored.tolist()}: a resume keeps its run's settings (start a new run_dir instead)")
+
+
 def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostState) -> None:  # noqa: C901
     """From `state` (fresh or restored by `tqc_jax.run.run`), the host loop with the on-device trainer's
     run directory: config.yaml (written by the caller),
@@ -694,13 +708,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     run_dir = Path(run_dir)
     hc = trainer.cfg
     lanes, n = hc.num_seeds, hc.num_envs
-    if getattr(env, "num_envs", lanes * n) != lanes * n:
-        raise ValueError(f"the env has {env.num_envs} envs; num_seeds={lanes} x num_envs={n} needs {lanes * n}")
-    for k_, values in hc.lane_hparams or ():  # a resume keeps the checkpoint's settings: refuse a changed config
-        restored = np.asarray(getattr(state.agent.hparams, k_), np.float64).reshape(-1)
-        if restored.shape != (lanes,) or not np.allclose(restored, values, rtol=1e-6):
-            raise ValueError(f"lane_hparams.{k_}={list(values)} contradicts the state being continued, which has "
-                             f"{restored.tolist()}: a resume keeps its run's settings (start a new run_dir instead)")
+    check_state(trainer, env, state)
     lane_steps = np.asarray(state.env_steps, np.int64).reshape(lanes).copy()  # valid transitions per lane
     lane_episodes = np.asarray(state.episodes, np.int64).reshape(lanes).copy()
     env_steps, updates = int(lane_steps.min()), int(state.updates)  # the schedule follows the slowest lane

@@ -336,6 +336,8 @@ def run(cfg: Any) -> Path:
         state = trainer.init(key)
         if resume:
             state = restore_state(found[1], state, cfg)
+            if isinstance(train_cfg, HostConfig):
+                host_loop.check_state(trainer, env, state)  # before the config is recorded: a refusal changes nothing
             _record_resume_config(run_dir, cfg, found[0])
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
         close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
@@ -432,6 +434,7 @@ def check_run_settings(cfg: dict) -> None:
     for key in _RUN_BOOLS:
         if key in cfg and not isinstance(cfg[key], bool):
             raise ValueError(f"{key}={cfg[key]!r} is invalid: must be true or false")
+    resume_refill_steps(cfg, 0, 0, 0)  # its value only (a refused resume must record none of its overrides)
     cache = cfg.get("compilation_cache")
     if cache is not None and not isinstance(cache, str):
         raise ValueError(f"compilation_cache={cache!r} is invalid: must be a directory path or null (off)")
