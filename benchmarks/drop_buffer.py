@@ -42,7 +42,7 @@ def drop_buffer(run_dir: str | Path, step: int, out_dir: str | Path) -> Path:
             shutil.copy2(p, out_dir / p.name)
     trainer, train_cfg, _ = run.build(cfg, train_env=False)
     template = trainer.init(run.initial_key(train_cfg))
-    state = run.restore_state(source, template, cfg)
+    state = run.restore_state(source, template)
     cfg["checkpoint_buffer"] = False
     run._write_config(out_dir / "config.yaml", cfg)
     return run.save_state(out_dir / "checkpoints", step, state, cfg)

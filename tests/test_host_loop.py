@@ -470,8 +470,11 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
         load_policy(singles[3], lane=1)
     copy = lanes.parent / "lanes_resumed"  # the fixture's run stays as it was for the other test
     shutil.copytree(lanes, copy)
+    with pytest.raises(ValueError, match=r"lane_hparams=.* differs from the run's lane_hparams=None"):
+        resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"])
+    # a caller's own config that contradicts the state it continues is refused by the host loop's check
     with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9, 0.9\] contradicts the state being continued"):
-        run(resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"]))
+        run(resume_config(copy, ["total_env_steps=1000"]) | {"lane_hparams": {"gamma": [0.9, 0.9]}})
     with pytest.raises(ValueError, match=r"num_seeds=3 differs from the run's num_seeds=2: .*a resume cannot change"):
         run(resume_config(copy, ["num_seeds=3", "total_env_steps=1000"]))
     assert not list(copy.glob("config_before_step_*.yaml"))  # a refused resume records none of its overrides

@@ -141,8 +141,35 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
     assert resume_config(host, ["num_envs=2"])["num_envs"] == 2
     with pytest.raises(ValueError, match=r"buffer_capacity=500 differs from the run's buffer_capacity=1000"):
         resume_config(device, ["buffer_capacity=500"])
-    assert resume_config(device, ["buffer_capacity=500", "checkpoint_buffer=false"])["buffer_capacity"] == 500
+    # the saved config's checkpoint_buffer says what its checkpoints hold; the resume's only how it saves
+    with pytest.raises(ValueError, match=r"buffer_capacity=500 differs from the run's buffer_capacity=1000"):
+        resume_config(device, ["buffer_capacity=500", "checkpoint_buffer=false"])
     assert resume_config(saved("lean", "pendulum", checkpoint_buffer=False), ["buffer_capacity=500"])
+    # what the checkpoint's state holds (its value would silently win over the override), what the buffer and the
+    # networks were filled and trained under, and the task itself are the run's
+    task = saved("task", "gym", seed=0, reward_scale=1.0, lane_hparams=None,
+                 algo={"n_critics": 2, "name": "tqc", "gamma": 0.99, "critic_lr": 3e-4, "init_alpha": 1.0})
+    OmegaConf.save(OmegaConf.merge(OmegaConf.load(task / "config.yaml"), {"env": {
+        "id": "HalfCheetah-v5", "episode_length": 1000, "vectorization": "sync"}}), task / "config.yaml")
+    for override, message in (
+            ("seed=7", r"seed=7 differs from the run's seed=0: the checkpoint's state carries the run's random keys"),
+            ("reward_scale=100.0", r"reward_scale=100.0 differs .*: the replay buffer holds rewards at the run's scale"),
+            ("algo.gamma=0.5", r"algo.gamma=0.5 differs from the run's algo.gamma=0.99: the checkpoint's state holds it"),
+            ("algo.critic_lr=1e-5", r"algo.critic_lr=1e-05 differs from the run's algo.critic_lr=0.0003"),
+            ("+algo.target_entropy=-3.0", r"algo.target_entropy=-3.0 differs from the run's algo.target_entropy=None"),
+            ("algo.init_alpha=0.05", r"algo.init_alpha=0.05 differs .*: the checkpoint's state holds α"),
+            ("algo.name=sac", r"algo.name='sac' differs from the run's algo.name='tqc'"),
+            ("+lane_hparams={gamma:[0.9,0.9]}", r"lane_hparams=\{'gamma': \[0.9, 0.9\]\} differs from the run's "
+                                                r"lane_hparams=None: the checkpoint's state holds each lane's"),
+            ("env.id=Walker2d-v5", r"env.id='Walker2d-v5' differs from the run's env.id='HalfCheetah-v5': the env's "
+                                   r"settings define the task"),
+            ("env.name=pendulum", r"env.name='pendulum' differs from the run's env.name='gym'"),
+            ("+env.backend=mjx", r"env.backend='mjx' differs from the run's env.backend=None")):
+        with pytest.raises(ValueError, match=message):
+            resume_config(task, [override])
+    kept = resume_config(task, ["env.episode_length=500", "env.vectorization=async", "total_env_steps=9",
+                                "algo.critic_dropout=0.01", "eval_every=3"])
+    assert (kept["env"]["episode_length"], kept["env"]["vectorization"], kept["total_env_steps"]) == (500, "async", 9)
     with pytest.raises(ValueError, match=r"num_seeds=2 differs from the run's num_seeds=1"):
         resume_config(host, ["num_seeds=2"])
     with pytest.raises(ValueError, match=r"algo.n_critics=3 differs from the run's algo.n_critics=2"):
@@ -514,6 +541,36 @@ def test_the_refill_after_a_buffer_less_resume_is_the_buffer_it_lost_at_most_its
     for bad in (-1, 2.5, True, "all"):
         with pytest.raises(ValueError, match=rf"resume_refill_steps={bad!r} is invalid: must be null"):
             resume_refill_steps({"resume_refill_steps": bad}, 3_000, 0, 100_000)
+
+
+def test_a_resume_reads_whether_its_checkpoint_holds_the_buffer_from_the_checkpoint(tmp_path):
+    """checkpoint_buffer says how the checkpoints a run writes are saved; a resume that changes it restores its
+    checkpoint as that was saved: the buffer continues where it was saved, is refilled where it was not."""
+    import shutil
+
+    from tqc_jax.run import build, holds_buffer, resume_config
+
+    trainer, train_cfg, _ = build(OmegaConf.to_container(tiny_cfg(tmp_path / "x"), resolve=True))
+    template = jax.eval_shape(trainer.init, jax.random.key(train_cfg.seed))
+
+    def latest_agent_step(run_dir):
+        path = checkpoint.latest(run_dir / "checkpoints")[1]
+        shaped = template if holds_buffer(path, template) else template._replace(buffer=None)
+        return int(checkpoint.restore_part(path, shaped, lambda s: s.agent).step)
+
+    for saved_with, first_buffer in (("true", True), ("false", False)):
+        run_dir = run(tiny_cfg(tmp_path / saved_with, f"checkpoint_buffer={saved_with}", "total_env_steps=512"))
+        assert holds_buffer(checkpoint.latest(run_dir / "checkpoints")[1], template) == first_buffer
+        before = latest_agent_step(run_dir)
+        flipped = "false" if first_buffer else "true"
+        run(resume_config(run_dir, [f"checkpoint_buffer={flipped}", "total_env_steps=1024"]))
+        step, path = checkpoint.latest(run_dir / "checkpoints")
+        assert step == 1024 and holds_buffer(path, template) == (not first_buffer)  # saved as the resume says
+        # 16 iterations of 8 envs x 4 steps, 4 updates each: all 16 update where the buffer was restored; without
+        # it they first refill the 512 steps it held (15 iterations: the last one always updates)
+        assert latest_agent_step(run_dir) - before == (16 * 4 if first_buffer else 4)
+        assert load_policy(run_dir)(np.zeros(3, np.float32)).shape == (1,)
+        assert OmegaConf.load(run_dir / "config.yaml").checkpoint_buffer == (not first_buffer)
 
 
 def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):

@@ -83,13 +83,10 @@ def restore_part(path: str | Path, template: Any, part: Callable[[Any], Any]) ->
     if not all(isinstance(x, _Leaf) for x in picked):
         raise ValueError(message)
     numbers = [x.number for x in picked]
-    raw = {i: jax.eval_shape(jax.random.key_data, leaf) if _is_key(leaf)
-           else jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype) for i, leaf in enumerate(leaves)}
+    raw = _raw_specs(leaves)
     # the checkpoint must hold the template's whole state (reading by leaf number would otherwise hand back
     # another array's values where the layouts differ): the same arrays, with the same shapes, as `restore` checks
-    meta = ocp.PyTreeCheckpointer().metadata(Path(path).resolve()).item_metadata
-    saved = {k: tuple(v.shape) for k, v in (meta.tree if hasattr(meta, "tree") else meta).items()}
-    expected = {f"{i:05d}": tuple(spec.shape) for i, spec in raw.items() if np.prod(spec.shape) > 0}
+    saved, expected = stored_shapes(path), saved_shapes(template)
     if saved != expected:
         differ = sorted(k for k in set(saved) | set(expected) if saved.get(k) != expected.get(k))
         raise ValueError(f"checkpoint {path} does not match the template state: it holds {len(saved)} arrays, the "
@@ -105,6 +102,24 @@ def restore_part(path: str | Path, template: Any, part: Callable[[Any], Any]) ->
         value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in wanted else jnp.zeros(raw[i].shape, raw[i].dtype)
         values.append(jax.random.wrap_key_data(value, impl=_key_impl(leaves[i])) if _is_key(leaves[i]) else value)
     return jax.tree.unflatten(jax.tree.structure(selected), values)
+
+
+def _raw_specs(leaves: list) -> dict[int, jax.ShapeDtypeStruct]:
+    """Leaf number -> the array `save` writes for it (a key leaf's raw key data), as a shape and dtype."""
+    return {i: jax.eval_shape(jax.random.key_data, leaf) if _is_key(leaf)
+            else jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype) for i, leaf in enumerate(leaves)}
+
+
+def saved_shapes(template: Any) -> dict[str, tuple]:
+    """The arrays (name -> shape) that `save` writes for a state shaped as `template`, concrete or abstract."""
+    return {f"{i:05d}": tuple(spec.shape) for i, spec in _raw_specs(jax.tree.leaves(template)).items()
+            if np.prod(spec.shape) > 0}
+
+
+def stored_shapes(path: str | Path) -> dict[str, tuple]:
+    """The arrays (name -> shape) a checkpoint written by `save` holds, read from its metadata alone."""
+    meta = ocp.PyTreeCheckpointer().metadata(Path(path).resolve()).item_metadata
+    return {k: tuple(v.shape) for k, v in (meta.tree if hasattr(meta, "tree") else meta).items()}
 
 
 class _Leaf:

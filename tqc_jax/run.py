@@ -26,6 +26,7 @@ import numpy as np
 import envs
 from envs import gym_envs
 from tqc_jax import buffer, checkpoint, host_loop
+from tqc_jax.agent import HParams
 from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
@@ -335,7 +336,7 @@ def run(cfg: Any) -> Path:
             trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
         state = trainer.init(key)
         if resume:
-            state = restore_state(found[1], state, cfg)
+            state = restore_state(found[1], state)
             if isinstance(train_cfg, HostConfig):
                 host_loop.check_state(trainer, env, state)  # before the config is recorded: a refusal changes nothing
             _record_resume_config(run_dir, cfg, found[0])
@@ -719,9 +720,16 @@ def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
     return checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
 
 
-def restore_state(path: Path, template: Any, cfg: dict) -> Any:
-    """The inverse of `save_state`; a run saved without its buffer resumes with the template's empty one."""
-    if cfg.get("checkpoint_buffer", True):
+def holds_buffer(path: Path, template: Any) -> bool:
+    """Whether the checkpoint at `path` holds the replay buffer: its arrays are those of a whole state shaped as
+    `template` (concrete or abstract), not of the state less its buffer. Read from the checkpoint, not from
+    `checkpoint_buffer`, which a resume may change: it says how the checkpoints the run writes are saved."""
+    return checkpoint.stored_shapes(path) == checkpoint.saved_shapes(template)
+
+
+def restore_state(path: Path, template: Any) -> Any:
+    """The inverse of `save_state`; a checkpoint saved without its buffer restores with the template's empty one."""
+    if holds_buffer(path, template):
         return checkpoint.restore(path, template)
     return checkpoint.restore(path, template._replace(buffer=None))._replace(buffer=template.buffer)
 
@@ -872,7 +880,7 @@ def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int
     elif lane != 0:
         raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
     template = jax.eval_shape(trainer.init, initial_key(train_cfg))
-    if not cfg.get("checkpoint_buffer", True):
+    if not holds_buffer(found[1], template):
         template = template._replace(buffer=None)  # as `save_state` wrote it
     loaded = LoadedAgent(*checkpoint.restore_part(found[1], template, lambda s: (s.agent, s.obs_stats)))
     if isinstance(train_cfg, HostConfig):
@@ -948,6 +956,23 @@ _STATE_SHAPE_KEYS = ("num_envs", "buffer_capacity", "num_seeds", "algo.n_critics
                      "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm")
 
 
+# what else a resume cannot change, and why: the checkpoint's state holds it (where the state's value would silently
+# win over the override), or the buffer and the networks were filled and trained under it
+_RESUME_FIXED = {
+    "normalize_obs": "the checkpoint's networks were trained on the observations as the run fed them",
+    "n_step": "the checkpoint's state holds the run's n-step windows",  # on device only: each host row has its own γ^k
+    "reward_scale": "the replay buffer holds rewards at the run's scale and the critics learnt values at it",
+    "seed": "the checkpoint's state carries the run's random keys, so the run would go on as the old seed's",
+    "lane_hparams": "the checkpoint's state holds each lane's settings",
+    "algo.name": "the checkpoint holds that algorithm's state",
+    "algo.init_alpha": "the checkpoint's state holds α as the run left it",
+    **{f"algo.{k}": "the checkpoint's state holds it (a traced setting of the agent), whose value would win"
+       for k in HParams._fields},
+}
+# env.* keys a resume may change: the time limit, and how a gymnasium run's envs are vectorised
+_RESUMABLE_ENV_KEYS = ("episode_length", "vectorization")
+
+
 def _plain(value: Any) -> Any:
     from omegaconf import OmegaConf
 
@@ -970,13 +995,16 @@ def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
     cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
     host = gym_envs.is_gym(OmegaConf.select(saved, "env.name"))
     fixed = {key: "the checkpoint's state has the run's shapes" for key in _STATE_SHAPE_KEYS}
-    fixed["normalize_obs"] = "the checkpoint's networks were trained on the observations as the run fed them"
-    if not host:  # the host loop packs n-step rows on the host; each stored row carries its own γ^k, so mixed is sound
-        fixed["n_step"] = "the checkpoint's state holds the run's n-step windows"
+    fixed |= {key: why for key, why in _RESUME_FIXED.items() if not (host and key == "n_step")}
+    task = "the env's settings define the task the checkpoint's networks (and its buffer) learnt"
+    env_keys = set(OmegaConf.select(saved, "env", default=None) or {}) | set(OmegaConf.select(cfg, "env", default=None) or {})
+    fixed |= {f"env.{k}": task for k in sorted(map(str, env_keys)) if k not in _RESUMABLE_ENV_KEYS}
     for key, why in fixed.items():
-        if (key == "num_envs" and host) or (key == "buffer_capacity" and not OmegaConf.select(cfg, "checkpoint_buffer",
-                                                                                              default=True)):
-            continue  # a host run's checkpoint holds no env states; a buffer-less one restores no buffer
+        # a host run's checkpoint holds no env states; one saved without its buffer restores none (the saved
+        # config's checkpoint_buffer: how the run wrote its checkpoints)
+        if (key == "num_envs" and host) or (key == "buffer_capacity" and not OmegaConf.select(
+                saved, "checkpoint_buffer", default=True)):
+            continue
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before != after:
             raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
