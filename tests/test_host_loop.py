@@ -472,8 +472,8 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
     shutil.copytree(lanes, copy)
     with pytest.raises(ValueError, match=r"lane_hparams=.* differs from the run's lane_hparams=None"):
         resume_config(copy, ["lane_hparams={gamma:[0.9,0.9]}", "total_env_steps=1000"])
-    # a caller's own config that contradicts the state it continues is refused by the host loop's check
-    with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9, 0.9\] contradicts the state being continued"):
+    # a caller's own config is checked against the run's saved one as the command line's is
+    with pytest.raises(ValueError, match=r"lane_hparams=\{'gamma': \[0.9, 0.9\]\} differs from the run's"):
         run(resume_config(copy, ["total_env_steps=1000"]) | {"lane_hparams": {"gamma": [0.9, 0.9]}})
     with pytest.raises(ValueError, match=r"num_seeds=3 differs from the run's num_seeds=2: .*a resume cannot change"):
         run(resume_config(copy, ["num_seeds=3", "total_env_steps=1000"]))
@@ -486,6 +486,29 @@ def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
         assert [int(r["env_steps"]) for r in mine] == [400, 400, 1000, 1000]
     metrics = list(csv.DictReader((copy / "metrics.csv").open()))
     assert int(metrics[-1]["env_steps"]) == 1000 and int(metrics[-1]["updates"]) > int(metrics[2]["updates"])
+
+
+def test_host_loop_run_refuses_a_state_whose_lane_settings_contradict_its_config(tmp_path):
+    """host_loop.run called directly (embedding) with a state of other lane_hparams than its trainer's config."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax import host_loop
+    from tqc_jax.run import build, close_envs, initial_key
+
+    def built(gammas):
+        cfg = OmegaConf.to_container(_cfg(tmp_path, "l", "num_seeds=2", f"lane_hparams={{gamma:{gammas}}}"),
+                                     resolve=True)
+        return build(cfg, train_env=False)
+
+    (trainer_a, cfg_a, _), (trainer_b, _, _) = built("[0.99,0.9]"), built("[0.9,0.9]")
+    try:
+        state = trainer_a.init(initial_key(cfg_a))
+        host_loop.check_state(trainer_a, None, state)  # its own state passes
+        with pytest.raises(ValueError, match=r"lane_hparams.gamma=\[0.9, 0.9\] contradicts the state being "
+                                             r"continued, which has \[0.99\d*, 0.(9|89)\d*\]"):
+            host_loop.check_state(trainer_b, None, state)
+    finally:
+        close_envs(trainer_a), close_envs(trainer_b)
 
 
 def test_policy_noise_replays_a_checkpoints_policy_as_evaluation_does_and_adds_the_noise(lanes_run):

@@ -325,6 +325,10 @@ def run(cfg: Any) -> Path:
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
+    if resume and (run_dir / "config.yaml").exists():  # as resume_config checks the CLI's (a caller's own config too)
+        from omegaconf import OmegaConf
+
+        check_resume_settings(OmegaConf.load(run_dir / "config.yaml"), cfg)
     trainer, train_cfg, env = build(cfg)
     try:
         found = _check_built_run(cfg, train_cfg, env, run_dir)
@@ -979,20 +983,12 @@ def _plain(value: Any) -> Any:
     return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
 
 
-def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
-    """The run's own saved config, with the command line's `key=value` overrides on top (e.g. a larger
-    total_env_steps); choosing another env or algo group is refused, since the state would not fit."""
+def check_resume_settings(saved: Any, cfg: Any) -> None:
+    """Refuse, by name, a resume config `cfg` that changes what the run's `saved` config fixes for its life
+    (`_STATE_SHAPE_KEYS`, `_RESUME_FIXED`, the env's task keys); both are configs or dicts."""
     from omegaconf import OmegaConf
 
-    path = Path(run_dir) / "config.yaml"
-    if not path.exists():
-        raise ValueError(f"resume={str(run_dir)!r}: no config.yaml there; is it a run directory?")
-    rest = [o for o in overrides if not o.startswith("resume=")]
-    groups = [o for o in rest if o.split("=", 1)[0].lstrip("+~") in ("env", "algo")]
-    if groups:
-        raise ValueError(f"resume={str(run_dir)!r} continues that run's own env and algo; drop {groups}")
-    saved = OmegaConf.load(path)
-    cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    saved, cfg = (OmegaConf.create(c) if isinstance(c, dict) else c for c in (saved, cfg))
     host = gym_envs.is_gym(OmegaConf.select(saved, "env.name"))
     fixed = {key: "the checkpoint's state has the run's shapes" for key in _STATE_SHAPE_KEYS}
     fixed |= {key: why for key, why in _RESUME_FIXED.items() if not (host and key == "n_step")}
@@ -1009,6 +1005,23 @@ def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
         if before != after:
             raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
                              f"so a resume cannot change {key}")
+
+
+def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
+    """The run's own saved config, with the command line's `key=value` overrides on top (e.g. a larger
+    total_env_steps); choosing another env or algo group is refused, since the state would not fit."""
+    from omegaconf import OmegaConf
+
+    path = Path(run_dir) / "config.yaml"
+    if not path.exists():
+        raise ValueError(f"resume={str(run_dir)!r}: no config.yaml there; is it a run directory?")
+    rest = [o for o in overrides if not o.startswith("resume=")]
+    groups = [o for o in rest if o.split("=", 1)[0].lstrip("+~") in ("env", "algo")]
+    if groups:
+        raise ValueError(f"resume={str(run_dir)!r} continues that run's own env and algo; drop {groups}")
+    saved = OmegaConf.load(path)
+    cfg = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in rest]))
+    check_resume_settings(saved, cfg)
     cfg.resume = str(run_dir)
     return OmegaConf.to_container(cfg, resolve=True)
 
