@@ -869,7 +869,7 @@ class LoadedAgent(NamedTuple):
     obs_stats: Any
 
 
-def load_state(run_dir: Path, cfg: dict, trainer: Any, train_cfg: Any, lane: int = 0,
+def load_state(run_dir: Path, trainer: Any, train_cfg: Any, lane: int = 0,
                step: int | None = None) -> tuple[int, LoadedAgent]:
     """(step, agent and normaliser) of a run's newest checkpoint, or of `checkpoints/step_{step}` where `step`
     is given (the caller checks it exists); of a host run with lanes, lane `lane`'s (the run of seed
@@ -918,7 +918,7 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
             cfg[key] = default
     trainer, train_cfg, _ = build(cfg, train_env=False)
     try:
-        step, loaded = load_state(run_dir, cfg, trainer, train_cfg, lane, step)
+        step, loaded = load_state(run_dir, trainer, train_cfg, lane, step)
     except BaseException:
         close_envs(trainer)
         raise
