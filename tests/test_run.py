@@ -122,8 +122,8 @@ def test_cli_resume_uses_the_runs_own_config(tmp_path, monkeypatch):
 
 
 def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_path):
-    """num_envs shapes an on-device run's env states, not a host run's checkpoint; buffer_capacity shapes the
-    buffer only where the checkpoint holds it (checkpoint_buffer)."""
+    """num_envs shapes an on-device run's env states, not a host run's checkpoint (buffer_capacity, which shapes
+    the buffer only where the checkpoint holds it, is checked against the checkpoint itself: the test below)."""
     from omegaconf import OmegaConf
 
     from tqc_jax.run import resume_config
@@ -139,12 +139,6 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
     with pytest.raises(ValueError, match=r"num_envs=2 differs from the run's num_envs=4"):
         resume_config(device, ["num_envs=2"])
     assert resume_config(host, ["num_envs=2"])["num_envs"] == 2
-    with pytest.raises(ValueError, match=r"buffer_capacity=500 differs from the run's buffer_capacity=1000"):
-        resume_config(device, ["buffer_capacity=500"])
-    # the saved config's checkpoint_buffer says what its checkpoints hold; the resume's only how it saves
-    with pytest.raises(ValueError, match=r"buffer_capacity=500 differs from the run's buffer_capacity=1000"):
-        resume_config(device, ["buffer_capacity=500", "checkpoint_buffer=false"])
-    assert resume_config(saved("lean", "pendulum", checkpoint_buffer=False), ["buffer_capacity=500"])
     # what the checkpoint's state holds (its value would silently win over the override), what the buffer and the
     # networks were filled and trained under, and the task itself are the run's
     task = saved("task", "gym", seed=0, reward_scale=1.0, lane_hparams=None,
@@ -543,7 +537,7 @@ def test_the_refill_after_a_buffer_less_resume_is_the_buffer_it_lost_at_most_its
             resume_refill_steps({"resume_refill_steps": bad}, 3_000, 0, 100_000)
 
 
-def test_a_resume_reads_whether_its_checkpoint_holds_the_buffer_from_the_checkpoint(tmp_path):
+def test_a_resume_reads_whether_its_checkpoint_holds_the_buffer_from_the_checkpoint(tmp_path, monkeypatch):
     """checkpoint_buffer says how the checkpoints a run writes are saved; a resume that changes it restores its
     checkpoint as that was saved: the buffer continues where it was saved, is refilled where it was not."""
     import shutil
@@ -571,6 +565,19 @@ def test_a_resume_reads_whether_its_checkpoint_holds_the_buffer_from_the_checkpo
         assert latest_agent_step(run_dir) - before == (16 * 4 if first_buffer else 4)
         assert load_policy(run_dir)(np.zeros(3, np.float32)).shape == (1,)
         assert OmegaConf.load(run_dir / "config.yaml").checkpoint_buffer == (not first_buffer)
+    # buffer_capacity may change only from a checkpoint saved without its buffer, whatever config.yaml says
+    # (a resume killed before its first checkpoint leaves config.yaml's checkpoint_buffer ahead of it): the
+    # "false" run's newest checkpoint holds its buffer now, the "true" run's does not
+    def no_compile(*args, **kwargs):
+        raise AssertionError("compiled before the resume was refused")
+
+    with monkeypatch.context() as patch:
+        patch.setattr("tqc_jax.run.compile_concurrently", no_compile)
+        with pytest.raises(ValueError, match=r"buffer_capacity=8192 does not fit checkpoint .*step_1024: it holds the "
+                                             r"replay buffer at another capacity"):
+            run(resume_config(tmp_path / "false", ["buffer_capacity=8192", "total_env_steps=2048"]))
+    run(resume_config(tmp_path / "true", ["buffer_capacity=8192", "total_env_steps=1536"]))
+    assert checkpoint.latest(tmp_path / "true" / "checkpoints")[0] == 1536
 
 
 def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
@@ -766,7 +773,9 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert found[0] >= int(rows[-1]["env_steps"])
     more = str(found[0] + (512 if loop == "on-device" else 100))
-    again = subprocess.run([sys.executable, "-m", "tqc_jax.run", f"resume={run_dir}", f"total_env_steps={more}"],
+    # a key of the run's own env, absent from the default config Hydra composes first (env=pendulum), passes
+    own = [f"env.vectorization={'async' if loop == 'host-async' else 'sync'}"] if loop.startswith("host") else []
+    again = subprocess.run([sys.executable, "-m", "tqc_jax.run", f"resume={run_dir}", f"total_env_steps={more}", *own],
                            capture_output=True, text=True, timeout=600, cwd=REPO)
     assert again.returncode == 0, again.stderr[-3000:]
     assert checkpoint.latest(run_dir / "checkpoints")[0] >= int(more)

@@ -282,10 +282,30 @@ def use_compilation_cache(path: str | None) -> None:
         jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # bytes; least recently used go first
 
 
-def _check_built_run(cfg: dict, train_cfg: Any, env: Any, run_dir: Path) -> tuple[int, Path] | None:
+def _check_checkpoint_fits(path: Path, template: Any, cfg: dict) -> None:
+    """Refuse a checkpoint whose arrays are neither those of a state shaped as `template` (abstract) nor of that
+    state less its buffer, naming buffer_capacity where only the buffer's differ: read from the checkpoint's
+    metadata, before anything compiles (the restore itself comes after the compile)."""
+    full, lean = checkpoint.saved_shapes(template), checkpoint.saved_shapes(template._replace(buffer=None))
+    stored = checkpoint.stored_shapes(path)
+    if stored in (full, lean):
+        return
+    buffer_ids = {id(x) for x in jax.tree.leaves(template.buffer)}
+    in_buffer = {f"{i:05d}" for i, x in enumerate(jax.tree.leaves(template)) if id(x) in buffer_ids}
+    differ = {k for k in set(stored) | set(full) if stored.get(k) != full.get(k)}
+    if set(stored) == set(full) and differ <= in_buffer:
+        raise ValueError(f"buffer_capacity={cfg.get('buffer_capacity')!r} does not fit checkpoint {path}: it holds the "
+                         f"replay buffer at another capacity, so a resume can change buffer_capacity only from a "
+                         f"checkpoint saved without its buffer (checkpoint_buffer=false)")
+    raise ValueError(f"checkpoint {path} does not match this run's state: it holds {len(stored)} arrays, the state "
+                     f"{len(full)} ({len(lean)} without its buffer); it was saved with other settings")
+
+
+def _check_built_run(cfg: dict, trainer: Any, train_cfg: Any, env: Any, run_dir: Path) -> tuple[int, Path] | None:
     """What is checked once the run is built and before anything compiles or is written (a refused run must
-    leave no compile running and no directory): the buffer fits the device; a resume's checkpoint exists and
-    its step is within the budget. Returns that checkpoint (step, path), None for a fresh run."""
+    leave no compile running and no directory): the buffer fits the device; a resume's checkpoint exists, its
+    step is within the budget and its arrays fit the state. Returns that checkpoint (step, path), None for a
+    fresh run."""
     _check_buffer_fits(train_cfg, env.observation_size, env.action_size)
     resume = cfg.get("resume")
     if not resume:
@@ -304,6 +324,7 @@ def _check_built_run(cfg: dict, train_cfg: Any, env: Any, run_dir: Path) -> tupl
     if at > last:
         raise ValueError(f"resume={resume!r}: its checkpoint is at env step {at:,}, past total_env_steps="
                          f"{train_cfg.total_env_steps:,}; pass a larger total_env_steps to train on")
+    _check_checkpoint_fits(found[1], jax.eval_shape(trainer.init, initial_key(train_cfg)), cfg)
     return found
 
 
@@ -325,13 +346,15 @@ def run(cfg: Any) -> Path:
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
-    if resume and (run_dir / "config.yaml").exists():  # as resume_config checks the CLI's (a caller's own config too)
+    if resume and (run_dir / "config.yaml").exists():  # a caller's own config as resume_config makes the CLI's:
         from omegaconf import OmegaConf
 
-        check_resume_settings(OmegaConf.load(run_dir / "config.yaml"), cfg)
+        saved = OmegaConf.load(run_dir / "config.yaml")  # the keys it leaves out are the run's
+        cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)
+        check_resume_settings(saved, cfg)
     trainer, train_cfg, env = build(cfg)
     try:
-        found = _check_built_run(cfg, train_cfg, env, run_dir)
+        found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             _write_config(run_dir / "config.yaml", cfg)
@@ -936,6 +959,17 @@ def load_policy(run_dir: str | Path, lane: int = 0):
     return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
 
 
+def _resume_override(arg: str) -> str:
+    """A resume's `key=value` as Hydra's `++key=value`: Hydra checks overrides against the default config it
+    composes first (env=pendulum), where a key of the run's own env (`env.vectorization` of a gymnasium run, say)
+    does not exist; `resume_config` merges them onto the run's saved config instead. Flags, Hydra's own keys,
+    `+`/`~` forms and the env/algo groups (which `resume_config` refuses by name) pass unchanged."""
+    key = arg.split("=", 1)[0]
+    if "=" not in arg or arg.startswith(("-", "+", "~")) or key in ("resume", "env", "algo") or key.startswith("hydra"):
+        return arg
+    return "++" + arg
+
+
 def main() -> None:
     import hydra
 
@@ -948,15 +982,18 @@ def main() -> None:
             cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
         run(cfg)
 
+    if any(a.startswith("resume=") for a in sys.argv[1:]):
+        sys.argv[1:] = [_resume_override(a) for a in sys.argv[1:]]
     try:
         _main()
     except KeyboardInterrupt:  # the loop has checkpointed and said where; no traceback for a Ctrl-C
         raise SystemExit(130)
 
 
-# settings that shape the checkpointed state (on device the env states; the buffer where it is checkpointed; the
-# host loop's lanes; the networks): fixed for a run's life
-_STATE_SHAPE_KEYS = ("num_envs", "buffer_capacity", "num_seeds", "algo.n_critics", "algo.n_quantiles",
+# settings that shape the checkpointed state (on device the env states; the host loop's lanes; the networks): fixed
+# for a run's life. buffer_capacity is too where the checkpoint holds the buffer, which the checkpoint itself
+# says (`_check_checkpoint_fits`)
+_STATE_SHAPE_KEYS = ("num_envs", "num_seeds", "algo.n_critics", "algo.n_quantiles",
                      "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm")
 
 
@@ -996,11 +1033,8 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
     env_keys = set(OmegaConf.select(saved, "env", default=None) or {}) | set(OmegaConf.select(cfg, "env", default=None) or {})
     fixed |= {f"env.{k}": task for k in sorted(map(str, env_keys)) if k not in _RESUMABLE_ENV_KEYS}
     for key, why in fixed.items():
-        # a host run's checkpoint holds no env states; one saved without its buffer restores none (the saved
-        # config's checkpoint_buffer: how the run wrote its checkpoints)
-        if (key == "num_envs" and host) or (key == "buffer_capacity" and not OmegaConf.select(
-                saved, "checkpoint_buffer", default=True)):
-            continue
+        if key == "num_envs" and host:
+            continue  # a host run's checkpoint holds no env states
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before != after:
             raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
