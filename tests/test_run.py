@@ -158,7 +158,9 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
             ("env.id=Walker2d-v5", r"env.id='Walker2d-v5' differs from the run's env.id='HalfCheetah-v5': the env's "
                                    r"settings define the task"),
             ("env.name=pendulum", r"env.name='pendulum' differs from the run's env.name='gym'"),
-            ("+env.backend=mjx", r"env.backend='mjx' differs from the run's env.backend=None")):
+            ("+env.backend=mjx", r"env.backend='mjx': the run's env has no setting 'backend' \(its settings: "
+                                 r"episode_length, id, name, vectorization\), and a resume cannot add one"),
+            ("+env.epsiode_length=5", r"env.epsiode_length=5: the run's env has no setting 'epsiode_length'")):
         with pytest.raises(ValueError, match=message):
             resume_config(task, [override])
     kept = resume_config(task, ["env.episode_length=500", "env.vectorization=async", "total_env_steps=9",

@@ -1036,9 +1036,14 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
         if key == "num_envs" and host:
             continue  # a host run's checkpoint holds no env states
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
-        if before != after:
-            raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
-                             f"so a resume cannot change {key}")
+        if before == after:
+            continue
+        saved_env = OmegaConf.select(saved, "env", default=None) or {}
+        if key.startswith("env.") and key[4:] not in saved_env:  # a mistyped key, or one of another env
+            raise ValueError(f"{key}={_plain(after)!r}: the run's env has no setting {key[4:]!r} (its settings: "
+                             f"{', '.join(sorted(map(str, saved_env)))}), and a resume cannot add one")
+        raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "
+                         f"so a resume cannot change {key}")
 
 
 def resume_config(run_dir: str | Path, overrides: list[str]) -> dict:
