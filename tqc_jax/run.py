@@ -346,11 +346,12 @@ def run(cfg: Any) -> Path:
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
+    saved = None  # a resumed run's config.yaml, as a dict
     if resume and (run_dir / "config.yaml").exists():  # a caller's own config as resume_config makes the CLI's:
         from omegaconf import OmegaConf
 
-        saved = OmegaConf.load(run_dir / "config.yaml")  # the keys it leaves out are the run's
-        cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)
+        saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+        cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)  # the keys it leaves out are the run's
         check_resume_settings(saved, cfg)
     trainer, train_cfg, env = build(cfg)
     try:
@@ -366,7 +367,7 @@ def run(cfg: Any) -> Path:
             state = restore_state(found[1], state)
             if isinstance(train_cfg, HostConfig):
                 host_loop.check_state(trainer, env, state)  # before the config is recorded: a refusal changes nothing
-            _record_resume_config(run_dir, cfg, found[0])
+            _record_resume_config(run_dir, cfg, found[0], saved)
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
         close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
         raise
@@ -795,14 +796,14 @@ def _changed_settings(before: Any, after: Any, prefix: str = "") -> list[str]:
                                           else f"{prefix}.{key}")]
 
 
-def _record_resume_config(run_dir: Path, cfg: dict, at: int) -> None:
-    """A resume that changes settings (a larger total_env_steps, say) writes them into the run's config.yaml,
-    so the next `resume=RUN_DIR`, `evaluate` and `load_policy` read what the run now is; the config before is
-    kept as config_before_step_<at>.yaml (the first one kept where a resume at that step ran before)."""
+def _record_resume_config(run_dir: Path, cfg: dict, at: int, saved: dict | None) -> None:
+    """A resume that changes settings (a larger total_env_steps, say) writes them into the run's config.yaml
+    (`saved` as read before, None where there was none), so the next `resume=RUN_DIR`, `evaluate` and
+    `load_policy` read what the run now is; the config before is kept as config_before_step_<at>.yaml (the
+    first one kept where a resume at that step ran before)."""
     from omegaconf import OmegaConf
 
     path = run_dir / "config.yaml"
-    saved = OmegaConf.to_container(OmegaConf.load(path), resolve=True) if path.exists() else None
     now = OmegaConf.to_container(OmegaConf.create({**cfg, "resume": (saved or {}).get("resume")}), resolve=True)
     changed = _changed_settings(saved, now) if saved is not None else ["(no config.yaml before)"]
     if not changed:
@@ -1030,7 +1031,8 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
     fixed = {key: "the checkpoint's state has the run's shapes" for key in _STATE_SHAPE_KEYS}
     fixed |= {key: why for key, why in _RESUME_FIXED.items() if not (host and key == "n_step")}
     task = "the env's settings define the task the checkpoint's networks (and its buffer) learnt"
-    env_keys = set(OmegaConf.select(saved, "env", default=None) or {}) | set(OmegaConf.select(cfg, "env", default=None) or {})
+    saved_env = OmegaConf.select(saved, "env", default=None) or {}
+    env_keys = set(saved_env) | set(OmegaConf.select(cfg, "env", default=None) or {})
     fixed |= {f"env.{k}": task for k in sorted(map(str, env_keys)) if k not in _RESUMABLE_ENV_KEYS}
     for key, why in fixed.items():
         if key == "num_envs" and host:
@@ -1038,7 +1040,6 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
         before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if before == after:
             continue
-        saved_env = OmegaConf.select(saved, "env", default=None) or {}
         if key.startswith("env.") and key[4:] not in saved_env:  # a mistyped key, or one of another env
             raise ValueError(f"{key}={_plain(after)!r}: the run's env has no setting {key[4:]!r} (its settings: "
                              f"{', '.join(sorted(map(str, saved_env)))}), and a resume cannot add one")
