@@ -10,11 +10,11 @@ from typing import Any, Callable
 
 from envs.auv import AUV
 from envs.brax_envs import BRAX_BACKENDS, BRAX_ENVS, make_brax
-from envs.core import Env, EnvState
+from envs.core import Env, EnvState, count, unknown_options
 from envs.gym_envs import GYM_PRESETS, is_gym, make_gym
 from envs.pendulum import Pendulum
 from envs.playground_envs import dm_control_suite_tasks, make_playground
-from envs.wrappers import AutoResetWrapper, EpisodeWrapper, VmapWrapper
+from envs.wrappers import RESET_MODES, AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
 def _pendulum(backend: str | None = None, **kwargs: Any) -> Pendulum:
     if backend is not None:  # pure JAX, one implementation: a backend asked for would be silently ignored
@@ -59,7 +59,7 @@ def make_single(name: str, backend: str | None = None, **kwargs: Any):
     except TypeError as err:  # an `env.` option the env's constructor does not take
         if not kwargs or "argument" not in str(err):
             raise
-        raise ValueError(f"env options {sorted(kwargs)} are not all settings of env={name}: {err}") from err
+        raise ValueError(f"env options {unknown_options(err, kwargs)} are not settings of env={name}: {err}") from err
 
 
 def make(name: str, num_envs: int, episode_length: int = 1000, backend: str | None = None,
@@ -67,6 +67,11 @@ def make(name: str, num_envs: int, episode_length: int = 1000, backend: str | No
     """`num_envs` copies, time-limited and auto-reset; the final obs is kept in `info['final_obs']`.
     `reset`: "fresh" draws a new initial state at every reset, "pool" restarts from a random one of the
     `num_envs` initial states drawn at `reset` (no `reset` compiled into the step; see AutoResetWrapper)."""
+    # the wrappers' settings first: a bad one is refused before a simulator is built (humanoid's takes seconds)
+    num_envs, episode_length = count("num_envs", num_envs), count("episode_length", episode_length)
+    action_repeat = count("action_repeat", action_repeat)
+    if reset not in RESET_MODES:
+        raise ValueError(f"env.reset={reset!r} is invalid: must be one of {RESET_MODES}")
     env = make_single(name, backend, **kwargs)
     return AutoResetWrapper(VmapWrapper(EpisodeWrapper(env, episode_length, action_repeat), num_envs), reset=reset)
 

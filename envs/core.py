@@ -6,6 +6,8 @@ and the wrappers in `wrappers.py` work on either.
 
 from __future__ import annotations
 
+import numbers
+import re
 from typing import Any, Protocol
 
 import flax.struct
@@ -34,3 +36,18 @@ class Env(Protocol):
     def reset(self, rng: jax.Array) -> Any: ...
 
     def step(self, state: Any, action: jax.Array) -> Any: ...
+
+
+def count(field: str, value: Any) -> int:
+    """`value` as a positive int (a Python or NumPy integer, a sweep's `np.arange`; not a bool), else an error
+    naming `field`."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{field}={value!r} is invalid: must be a positive integer")
+    return int(value)
+
+
+def unknown_options(err: TypeError, given: dict) -> list[str]:
+    """The options of `given` that a constructor's TypeError says it does not take (all of them where the
+    message names none): for an error that lists only the wrong ones."""
+    named = re.findall(r"unexpected keyword argument '(\w+)'", str(err))
+    return sorted(k for k in given if k in named) or sorted(given)

@@ -19,9 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from envs.core import count, unknown_options
+
 GYM_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     "bipedal_walker": ("BipedalWalker-v3", {}),
-    "bipedal_walker_hardcore": ("BipedalWalker-v3", {"hardcore": True}),
+    "bipedal_walker_hardcore": ("BipedalWalkerHardcore-v3", {}),  # hardcore terrain, 2,000-step limit (v3's: 1,600)
     "humanoid_v5": ("Humanoid-v5", {}),
     "walker2d_v5": ("Walker2d-v5", {}),
     "halfcheetah_v5": ("HalfCheetah-v5", {}),
@@ -95,14 +97,16 @@ class GymVectorEnv:
     def __init__(self, env_id: str, num_envs: int, vectorization: str = "sync", episode_length: int | None = None,
                  seed: int = 0, **make_kwargs: Any):
         gym = _gymnasium()
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is invalid: must be a positive integer")
+        num_envs = count("num_envs", num_envs)
         if vectorization not in VECTORIZATION:
             raise ValueError(f"env.vectorization={vectorization!r} is invalid: must be one of {VECTORIZATION}")
-        if episode_length is not None and (isinstance(episode_length, bool) or not isinstance(episode_length, int)
-                                           or episode_length < 1):
-            raise ValueError(f"env.episode_length={episode_length!r} is invalid: a positive integer or null "
-                             "(null keeps the id's own time limit)")
+        try:
+            episode_length = None if episode_length is None else count("env.episode_length", episode_length)
+        except ValueError as err:
+            raise ValueError(f"{err} or null (null keeps the id's own time limit)") from None
+        if "max_episode_steps" in make_kwargs:  # gymnasium.make's own limit, which `time_limit` would not know
+            raise ValueError(f"env.max_episode_steps={make_kwargs['max_episode_steps']!r} is not an option here: "
+                             "the time limit is env.episode_length (null keeps the id's own)")
         if env_id not in gym.registry:
             close = [k for k in gym.registry if k.split("-")[0].lower() == env_id.split("-")[0].lower()]
             raise ValueError(f"env.id={env_id!r} is not a registered gymnasium id"
@@ -119,8 +123,24 @@ class GymVectorEnv:
         except TypeError as err:  # an `env.` option the simulator's constructor does not take
             if not make_kwargs or "argument" not in str(err):
                 raise
-            raise ValueError(f"env options {sorted(make_kwargs)} are not all settings of env.id={env_id!r} (they are "
-                             f"passed to gymnasium.make): {err}") from err
+            raise ValueError(f"env options {unknown_options(err, make_kwargs)} are not settings of env.id={env_id!r} "
+                             f"(env options are passed to gymnasium.make): {err}") from err
+        try:
+            self._check_spaces(gym, env_id)
+        except BaseException:  # a refused env leaves no simulator (an async vector env's worker processes) behind
+            self.env.close()
+            raise
+        space, obs_space = self.env.single_action_space, self.env.single_observation_space
+        self.env_id, self.num_envs, self.seed = env_id, num_envs, seed
+        self.observation_size, self.action_size = int(obs_space.shape[0]), int(space.shape[0])
+        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self._space_low, self._space_high, self._action_dtype = space.low, space.high, space.dtype
+        self._ended = np.zeros(num_envs, bool)  # the previous step ended these envs: this step resets them
+        self._return = np.zeros(num_envs)
+        self._length = np.zeros(num_envs, np.int64)
+
+    def _check_spaces(self, gym, env_id: str) -> None:
+        """Refuse what TQC cannot drive, and a vector env that does not auto-reset as `step` assumes."""
         space = self.env.single_action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"env.id={env_id!r} has action space {space}: TQC needs a 1-D continuous Box")
@@ -129,17 +149,17 @@ class GymVectorEnv:
         obs_space = self.env.single_observation_space
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
             raise ValueError(f"env.id={env_id!r} has observation space {obs_space}: a 1-D Box is needed")
-        self.env_id, self.num_envs, self.seed = env_id, num_envs, seed
-        self.observation_size, self.action_size = int(obs_space.shape[0]), int(space.shape[0])
-        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
-        self._ended = np.zeros(num_envs, bool)  # the previous step ended these envs: this step resets them
-        self._return = np.zeros(num_envs)
-        self._length = np.zeros(num_envs, np.int64)
+        mode = self.env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+            raise ValueError(f"env.id={env_id!r} made a vector env in autoreset mode {getattr(mode, 'value', mode)}: "
+                             "the host loop reads next-step auto-reset (its reset steps are not stored)")
 
     def scale_action(self, action: np.ndarray) -> np.ndarray:
-        """[-1, 1] → [low, high], clipped."""
+        """[-1, 1] → [low, high], clipped to the Box in its own dtype (a float32 rounding of a float64 bound can
+        lie outside it)."""
         action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        return (self._low + (action + 1.0) * 0.5 * (self._high - self._low)).astype(np.float32)
+        mapped = (self._low + (action + 1.0) * 0.5 * (self._high - self._low)).astype(self._action_dtype)
+        return np.clip(mapped, self._space_low, self._space_high)
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         obs, _ = self.env.reset(seed=self.seed if seed is None else seed)

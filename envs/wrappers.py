@@ -14,6 +14,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from envs.core import count
+
 
 def _where_done(done: jax.Array, if_done: Any, otherwise: Any) -> Any:
     """Per environment: leaves of `if_done` where done, else of `otherwise` (leading axis num_envs)."""
@@ -65,15 +67,21 @@ class Wrapper:
 
 
 class EpisodeWrapper(Wrapper):
-    """Ends an episode after `episode_length` env steps (each `action_repeat` simulator steps)."""
+    """Ends an episode after `episode_length` simulator steps, as Brax's wrapper counts them: one agent step is
+    `action_repeat` simulator steps, so an episode lasts `agent_steps` = ceil(episode_length / action_repeat)
+    agent steps; `info['steps']` counts simulator steps.
+
+    With `action_repeat > 1` a termination in an early sub-step ends the agent step there: the later sub-steps
+    leave the state as it was when it terminated and add no reward, so the final observation is the one at the
+    termination and `done` is not lost when the env's own flag is not sticky (Brax's hopper: `1 - is_healthy`).
+    Brax's wrapper reads `done` from the last sub-step only.
+    """
 
     def __init__(self, env: Any, episode_length: int, action_repeat: int = 1):
         super().__init__(env)
-        for name, value in (("episode_length", episode_length), ("action_repeat", action_repeat)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}={value!r} is invalid: must be a positive integer")
-        self.episode_length = episode_length
-        self.action_repeat = action_repeat
+        self.episode_length = count("episode_length", episode_length)
+        self.action_repeat = count("action_repeat", action_repeat)
+        self.agent_steps = -(-episode_length // action_repeat)
 
     def reset(self, rng: jax.Array):
         state = self.env.reset(rng)
@@ -82,17 +90,19 @@ class EpisodeWrapper(Wrapper):
 
     def step(self, state, action: jax.Array):
         def one(carry, _):
-            next_state = self.env.step(carry, action)
-            return next_state, next_state.reward
+            current, ended = carry
+            stepped = self.env.step(current, action)
+            kept = jax.tree.map(lambda old, new: jnp.where(ended > 0, old, new), current, stepped)
+            return (kept, jnp.maximum(ended, kept.done.astype(jnp.float32))), jnp.where(ended > 0, 0.0, stepped.reward)
 
         if self.action_repeat == 1:
             state = self.env.step(state, action)
             reward = state.reward
-        else:  # as Brax: rewards of the repeated sub-steps add up
-            state, rewards = jax.lax.scan(one, state, None, length=self.action_repeat)
+            terminated = state.done.astype(jnp.float32)
+        else:  # as Brax, the rewards of the repeated sub-steps add up (here, up to a termination)
+            (state, terminated), rewards = jax.lax.scan(one, (state, jnp.zeros(())), None, length=self.action_repeat)
             reward = jnp.sum(rewards, axis=0)
-        steps = state.info["steps"] + 1
-        terminated = state.done.astype(jnp.float32)
+        steps = state.info["steps"] + self.action_repeat
         truncation = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
         done = jnp.maximum(terminated, truncation)
         info = dict(state.info, steps=steps, truncation=truncation)
@@ -104,9 +114,7 @@ class VmapWrapper(Wrapper):
 
     def __init__(self, env: Any, num_envs: int):
         super().__init__(env)
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is invalid: must be a positive integer")
-        self.num_envs = num_envs
+        self.num_envs = count("num_envs", num_envs)
 
     def reset(self, rng: jax.Array):
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))

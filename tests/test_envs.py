@@ -74,6 +74,49 @@ def test_termination_at_the_time_limit_is_termination():
     np.testing.assert_array_equal(state.info["truncation"], [0])
 
 
+class Blip(Scripted):
+    """Terminates at its third simulator step only: the flag is not sticky, as Brax hopper's `1 - is_healthy`."""
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        return state.replace(done=(state.pipeline_state == 3).astype(jnp.float32))
+
+
+def test_action_repeat_ends_the_agent_step_at_a_termination_in_an_early_sub_step():
+    """action_repeat=2 over an env that terminates at simulator step 3 only: the agent's second step ends there,
+    with the obs and the rewards up to it (Brax's wrapper reads done from the last sub-step, 4, and loses it)."""
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Blip(), 100, action_repeat=2), 1))
+    state = jax.jit(env.reset)(jax.random.key(0))
+    step = jax.jit(env.step)
+    state = step(state, jnp.zeros((1, 1)))
+    np.testing.assert_array_equal(state.done, [0])
+    np.testing.assert_array_equal(state.reward, [1 + 2])
+    state = step(state, jnp.zeros((1, 1)))
+    np.testing.assert_array_equal(state.done, [1])
+    np.testing.assert_array_equal(state.info["truncation"], [0])
+    np.testing.assert_array_equal(state.info["final_obs"][:, 0], [3])  # the obs at the termination, not step 4's
+    np.testing.assert_array_equal(state.reward, [3])  # sub-step 4 came after the end: no reward
+    np.testing.assert_array_equal(state.obs[:, 0], [0])  # restarted
+
+
+@pytest.mark.parametrize("episode_length, action_repeat", [(5, 2), (6, 3), (4, 1)])
+def test_episode_length_counts_simulator_steps_as_brax_does(episode_length, action_repeat):
+    """As Brax's EpisodeWrapper: episode_length is in simulator steps, each agent step `action_repeat` of them, so
+    an episode lasts ceil(episode_length / action_repeat) agent steps; re-derived by stepping by hand."""
+    env = scripted(num_envs=1, episode_length=episode_length) if action_repeat == 1 else AutoResetWrapper(
+        VmapWrapper(EpisodeWrapper(Scripted(), episode_length, action_repeat), 1))
+    sim, agent, ended = 0, 0, None
+    while ended is None:  # by hand: agent steps until the simulator steps reach the limit
+        sim, agent = sim + action_repeat, agent + 1
+        ended = agent if sim >= episode_length else None
+    assert env.agent_steps == ended
+    state = env.reset(jax.random.key(0))
+    for t in range(1, ended + 1):
+        state = env.step(state, jnp.zeros((1, 1)))
+        np.testing.assert_array_equal(state.info["truncation"], [float(t == ended)])
+    np.testing.assert_array_equal(state.info["final_obs"][:, 0], [ended * action_repeat])
+
+
 def test_pendulum_matches_gymnasium_formulas():
     env = Pendulum()
     state = env.reset(jax.random.key(3))
@@ -114,6 +157,22 @@ def test_bad_wrapper_settings():
         envs.make("ant", 2, backend="physx")
     with pytest.raises(ValueError, match="env.backend='mjx' is invalid for env=pendulum: it is pure JAX"):
         envs.make("pendulum", 2, backend="mjx")  # not silently ignored
+
+
+def test_wrapper_settings_are_refused_before_the_simulator_is_built_and_numpy_integers_are_taken(monkeypatch):
+    built = []
+    real = envs.make_single
+    monkeypatch.setattr(envs, "make_single", lambda *a, **k: built.append(a) or real(*a, **k))
+    for kwargs, message in ((dict(num_envs=0), "num_envs=0 is invalid"), (dict(num_envs=True), "num_envs=True"),
+                            (dict(num_envs=2, episode_length=2.5), "episode_length=2.5 is invalid"),
+                            (dict(num_envs=2, action_repeat=0), "action_repeat=0 is invalid"),
+                            (dict(num_envs=2, reset="cached"), "env.reset='cached' is invalid")):
+        with pytest.raises(ValueError, match=message):
+            envs.make("humanoid", **kwargs)
+    assert built == []
+    env = envs.make("pendulum", np.int64(4), episode_length=np.int32(10), action_repeat=np.int64(2))  # np.arange sweeps
+    assert (env.num_envs, env.agent_steps) == (4, 5) and type(env.num_envs) is int
+    assert jax.jit(env.reset)(jax.random.key(0)).obs.shape == (4, 3)
 
 
 def _brax_builds_and_steps(name, backend):

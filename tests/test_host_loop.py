@@ -294,10 +294,90 @@ def test_presets_async_vectorization_and_clear_errors():
         make_gym("gym", 1, id="Pendulum-v7")
     with pytest.raises(ValueError, match=r"env.vectorization='threads' is invalid: must be one of \('sync', 'async'\)"):
         make_gym("gym", 1, id="Pendulum-v1", vectorization="threads")
-    with pytest.raises(ValueError, match=r"env options \['foo'\] are not all settings of env.id='Pendulum-v1'"):
+    with pytest.raises(ValueError, match=r"env options \['foo'\] are not settings of env.id='Pendulum-v1'"):
         make_gym("gym", 1, id="Pendulum-v1", foo=1)
     with pytest.raises(ValueError, match="env=bipedal_walker is BipedalWalker-v3; env.id='Ant-v5' contradicts it"):
         make_gym("bipedal_walker", 1, id="Ant-v5")
+    with pytest.raises(ValueError, match=r"env options \['foo'\] are not settings"):  # g is Pendulum-v1's: not named
+        make_gym("gym", 1, id="Pendulum-v1", g=9.81, foo=1)
+    with pytest.raises(ValueError, match="env.max_episode_steps=3 is not an option here: the time limit is "
+                                         "env.episode_length"):
+        make_gym("gym", 1, id="Pendulum-v1", max_episode_steps=3)
+    with pytest.raises(ValueError, match=r"env.episode_length=0 is invalid: must be a positive integer or null"):
+        make_gym("gym", 1, id="Pendulum-v1", episode_length=0)
+    counted = make_gym("gym", np.int64(2), id="Pendulum-v1", episode_length=np.int64(7))  # a sweep's NumPy integers
+    assert (counted.num_envs, counted.time_limit) == (2, 7) and type(counted.num_envs) is int
+    counted.close()
+
+
+def test_the_hardcore_preset_is_gymnasiums_hardcore_id_with_its_2000_step_limit():
+    """BipedalWalkerHardcore-v3 is registered with max_episode_steps=2000; BipedalWalker-v3(hardcore=True) would
+    keep v3's 1600 and cut Hardcore episodes 400 steps short of the published numbers'."""
+    from envs.gym_envs import make_gym
+
+    spec = gym.spec("BipedalWalkerHardcore-v3")
+    env = make_gym("bipedal_walker_hardcore", 1)
+    inner = env.env.envs[0]
+    while not isinstance(inner, gym.wrappers.TimeLimit):
+        inner = inner.env
+    assert env.time_limit == inner._max_episode_steps == spec.max_episode_steps == 2000
+    assert env.env.envs[0].unwrapped.hardcore
+    env.close()
+    make_gym("bipedal_walker_hardcore", 1, id="BipedalWalkerHardcore-v3").close()  # its own id agrees
+
+
+class _F64Box(gym.Env):
+    """A float64 action Box whose bounds float32 cannot hold (0.1, 0.3): the env asserts each action is inside."""
+
+    action_space = gym.spaces.Box(np.zeros(2), np.array([0.1, 0.3]), dtype=np.float64)
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(np.asarray(action)), action
+        return np.zeros(1, np.float32), 0.0, False, False, {}
+
+
+def test_actions_are_mapped_into_the_box_in_its_own_dtype():
+    from envs.gym_envs import make_gym
+
+    gym.register("TqcTestF64Box-v0", entry_point=_F64Box, max_episode_steps=5)
+    try:
+        env = make_gym("gym", 1, id="TqcTestF64Box-v0")
+        env.reset(seed=0)
+        for action in (np.ones((1, 2)), -np.ones((1, 2)), np.full((1, 2), 7.0)):
+            mapped = env.scale_action(action)
+            assert mapped.dtype == np.float64 and env.env.single_action_space.contains(mapped[0])
+            env.step(action)  # the env's own check passes
+        np.testing.assert_array_equal(env.scale_action(np.ones((1, 2))), [[0.1, 0.3]])
+        env.close()
+    finally:
+        gym.registry.pop("TqcTestF64Box-v0")
+
+
+def test_a_refused_gym_env_closes_what_it_made(monkeypatch):
+    """A refused action space (CartPole's Discrete) on an async vector env leaves no worker process behind; a
+    vector env that does not auto-reset at the next step (the host loop's assumption) is refused by its mode."""
+    import multiprocessing
+
+    from envs.gym_envs import make_gym
+
+    before = set(multiprocessing.active_children())
+    for _ in range(2):
+        with pytest.raises(ValueError, match="has action space Discrete"):
+            make_gym("gym", 3, id="CartPole-v1", vectorization="async")
+    assert set(multiprocessing.active_children()) - before == set()
+    real = gym.make_vec
+
+    def same_step(*args, vector_kwargs=None, **kwargs):
+        return real(*args, vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, **kwargs)
+
+    monkeypatch.setattr(gym, "make_vec", same_step)
+    with pytest.raises(ValueError, match="autoreset mode SameStep: the host loop reads next-step auto-reset"):
+        make_gym("gym", 2, id="Pendulum-v1")
     import envs
 
     with pytest.raises(ValueError, match="gymnasium env: it runs on the host"):

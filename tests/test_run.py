@@ -226,12 +226,12 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
     ("+eval_every_x=3", r"unknown top-level keys \['eval_every_x'\]: nothing reads them"),
     ("batch_size=5000", r"batch_size=5000 is invalid: must be <= buffer_capacity=4096"),
     ("buffer_capacity=16", r"buffer_capacity=16 is invalid: must be >= num_envs x unroll_length = 32"),
-    ("n_step=51", r"n_step=51 is invalid: must be <= env.episode_length=50"),
+    ("n_step=51", r"n_step=51 is invalid: must be <= the 50 agent steps of an episode \(env.episode_length=50"),
     ("eval_envs=0", r"eval_envs=0 is invalid: must be an integer >= 1"),
     ("seed=4294967296", r"seed=4294967296 is invalid: must be an integer in \[0, 4294967296\)"),
     ("algo.tau=0", r"algo.tau=0 is invalid: must be in \(0.0, 1.0\]"),
     ("algo.gamma=1.0", r"algo.gamma=1.0 is invalid: must be in \[0.0, 1.0\)"),
-    ("+env.foo=1", r"env options \['foo'\] are not all settings of env=pendulum"),
+    ("+env.foo=1", r"env options \['foo'\] are not settings of env=pendulum"),
     ("env.name=pendulm", r"env='pendulm' is unknown: valid names are .*pendulum.*gymnasium \(host\) envs: gym"),
 ])
 def test_bad_run_settings_are_named_before_anything_is_written(tmp_path, override, message):

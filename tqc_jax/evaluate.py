@@ -75,9 +75,12 @@ def _render(run_dir: Path, cfg: dict, trainer, state, seed: int) -> str | None:
     reset, step = jax.jit(env.reset), jax.jit(env.step)
     env_state = reset(jax.random.key(seed))
     states = [env_state.pipeline_state]
-    for _ in range(env_cfg["episode_length"]):
-        env_state = step(env_state, policy(env_state.obs))
-        states.append(env_state.pipeline_state)
+    repeat = env_cfg.get("action_repeat", 1)  # as training stepped it (EpisodeWrapper): each action for `repeat`
+    for t in range(env_cfg["episode_length"]):  # simulator steps, up to the limit or the first termination
+        if t % repeat == 0:
+            action = policy(env_state.obs)
+        env_state = step(env_state, action)
+        states.append(env_state.pipeline_state)  # every simulator step: the viewer and video play at real speed
         if float(env_state.done) > 0:
             break
     path = run_dir / "render.html"

@@ -74,15 +74,17 @@ def build(cfg: Any, train_env: bool = True):
     env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
                   action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
-    if train_cfg.n_step > env_cfg["episode_length"]:
-        raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= env.episode_length="
-                         f"{env_cfg['episode_length']} (a return cannot span more steps than an episode has)")
+    agent_steps = -(-env_cfg["episode_length"] // env_kw["action_repeat"])  # an episode's, as EpisodeWrapper counts
+    if train_cfg.n_step > agent_steps:
+        raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= the {agent_steps} agent steps of an "
+                         f"episode (env.episode_length={env_cfg['episode_length']} simulator steps, env.action_repeat="
+                         f"{env_kw['action_repeat']}): a return cannot span more steps than an episode has")
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_device, shards = eval_placement(cfg.get("eval_device"), cfg.get("eval_shards", "auto"), eval_envs)
     with jax.default_device(eval_device):  # the eval env's arrays where it runs (None: the default device)
         eval_env = envs.make(env_cfg["name"], eval_envs // shards, **env_kw)
     agent = make_agent(algo_cfg, env.observation_size, env.action_size)
-    trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env_cfg["episode_length"],
+    trainer = make_trainer(env, eval_env, agent, train_cfg, eval_episode_length=env.agent_steps,
                            eval_device=eval_device, eval_shards=shards)
     return trainer, train_cfg, env
 
