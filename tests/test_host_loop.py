@@ -534,6 +534,36 @@ def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
     assert int(last["episodes"]) == len(rows)
 
 
+def test_loading_an_async_run_steps_its_evaluation_in_this_process(lanes_run, tmp_path, monkeypatch):
+    """A run trained with async envs: load_policy's one env (made for the sizes) and an evaluation of more episodes
+    than this process may use cores are sync vector envs, not a worker process per episode; the numbers are the
+    same as the async envs' would be (sync and async step the same copies)."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    import envs.gym_envs as gym_envs
+    from tqc_jax import load_policy
+    from tqc_jax.evaluate import evaluate
+    from tqc_jax.run import usable_cpus
+
+    run_dir = tmp_path / "async"
+    shutil.copytree(lanes_run[0], run_dir)
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    cfg.env.vectorization = "async"
+    OmegaConf.save(cfg, run_dir / "config.yaml")
+    made, real = [], gym_envs.make_gym
+    monkeypatch.setattr(gym_envs, "make_gym", lambda *a, **k: made.append((a[1], k["vectorization"])) or real(*a, **k))
+    load_policy(run_dir, lane=np.int64(1))  # a sweep's NumPy integer picks the lane too
+    many = usable_cpus() + 1
+    result = evaluate(run_dir, episodes=many, lane=1)
+    assert made == [(1, "sync"), (many, "sync")]
+    made.clear()
+    evaluate(run_dir, episodes=2, lane=1)  # within the cores: as trained
+    assert made == [(2, "async")] if usable_cpus() >= 2 else [(2, "sync")]
+    assert result["episodes"] == many
+
+
 def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):
     from tqc_jax import load_policy
     from tqc_jax.run import resume_config
@@ -656,7 +686,8 @@ def test_render_of_a_gym_run_is_a_video_of_its_policys_episode(lanes_run, tmp_pa
     render = result["render"]
     assert render["steps"] == 200 and render["episode_return"] == pytest.approx(ref_return, rel=1e-4)
     assert json.loads((run_dir / "evaluation_lane1.json").read_text())["render"] == render
-    video = Image.open(render["video"])  # no ffmpeg here: a GIF, frames scaled to 320 wide
+    assert render["video"] == "render_lane1.gif"  # lane 1's own file, named relative to the run directory
+    video = Image.open(run_dir / render["video"])  # no ffmpeg here: a GIF, frames scaled to 320 wide
     frames, ms = [], 0  # Pillow merges equal consecutive frames into one, adding up their durations;
     # Pendulum's 30 fps: 201 frames play in 6.7 s, the frame times in the GIF's 10-ms steps (30 or 40 ms)
     for i in range(video.n_frames):
@@ -709,8 +740,8 @@ def test_an_mp4_writer_that_cannot_encode_falls_back_to_a_gif(tmp_path, monkeypa
     monkeypatch.setitem(sys.modules, "imageio.v2", v2)
     frames = [np.full((40, 60, 3), 40 * i, np.uint8) for i in range(5)]
     path = _save_frames(iter(frames), 30, tmp_path)
-    assert path == str(tmp_path / "render.gif") and sorted(p.name for p in tmp_path.iterdir()) == ["render.gif"]
-    assert Image.open(path).n_frames == 5
+    assert path == "render.gif" and sorted(p.name for p in tmp_path.iterdir()) == ["render.gif"]
+    assert Image.open(tmp_path / path).n_frames == 5
 
 
 def test_num_seeds_is_validated_and_host_only(tmp_path):

@@ -481,6 +481,56 @@ def test_evaluate_cli_on_pendulum(tmp_path):
         evaluate(tmp_path / "none")
 
 
+def test_evaluate_and_load_policy_pick_a_checkpoint_and_keep_the_result_whatever_the_render_does(tmp_path,
+                                                                                               monkeypatch):
+    """step=N picks an older checkpoint (learning starts at 256: the one at 128 is another policy than the newest's);
+    an incomplete newest step_N (a partial copy) is skipped with a warning; the statistics are in evaluation.json
+    before the render runs, so a render that fails (here, interrupted) loses none; plain mistakes are messages."""
+    import json
+    import shutil
+
+    import tqc_jax.evaluate as evaluate_module
+    from tqc_jax.evaluate import evaluate, main
+
+    run_dir = run(tiny_cfg(tmp_path / "p", "total_env_steps=384", "eval_every=384", "checkpoint_every=128"))
+    assert [at for at, _ in checkpoint.steps(run_dir / "checkpoints")] == [128, 256, 384]
+    main([f"run_dir={run_dir}", "episodes=3", "step=128", "seed=2"])
+    old = json.loads((run_dir / "evaluation.json").read_text())
+    assert (old["checkpoint_step"], old["episodes"], old["seed"], old["lane"]) == (128, 3, 2, 0)
+    newest = evaluate(run_dir, episodes=np.int64(3), seed=np.int64(2))  # a sweep's NumPy integers
+    assert newest["checkpoint_step"] == 384 and newest["eval_return_mean"] != old["eval_return_mean"]
+    obs = np.asarray(jax.random.normal(jax.random.key(0), (5, 3)))
+    assert not np.allclose(load_policy(run_dir, step=128)(obs), load_policy(run_dir)(obs))
+    np.testing.assert_allclose(load_policy(run_dir)(obs[0]), load_policy(run_dir)(obs)[0], atol=1e-6)  # one or a batch
+    with pytest.raises(ValueError, match=r"obs has shape \(5, 4\): this run's policy takes \(3,\) or \(\.\.\., 3\)"):
+        load_policy(run_dir)(np.zeros((5, 4)))
+    for args, message in ((["step=100"], r"step=100 is invalid: .* has no complete checkpoint of that step; it has "
+                                         r"steps \[128, 256, 384\]"),
+                          (["lane=1"], r"lane=1 is invalid: only host-loop runs with num_seeds > 1 have lanes"),
+                          (["step=-1"], r"step='-1' is invalid: must be an integer >= 0")):
+        with pytest.raises(SystemExit, match=message):  # the message and the usage, not a traceback
+            main([f"run_dir={run_dir}", *args])
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    (copy / "checkpoints" / "step_512").mkdir()  # a partial copy: the folder, without orbax's metadata
+    (copy / "checkpoints" / "step_640" / "d").mkdir(parents=True)
+    with pytest.warns(UserWarning, match=r"step_512, step_640 incomplete .*, skipped; the newest complete checkpoint "
+                                         r"is step_384"):
+        assert checkpoint.latest(copy / "checkpoints")[0] == 384
+    with pytest.raises(ValueError, match=r"checkpoint .*step_512 is incomplete"):
+        checkpoint.stored_shapes(copy / "checkpoints" / "step_512")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate_module, "_render", interrupted)
+    (copy / "evaluation.json").unlink()
+    with pytest.warns(UserWarning, match="incomplete"), pytest.raises(KeyboardInterrupt):
+        evaluate(copy, episodes=3, seed=2, render=True)
+    kept = json.loads((copy / "evaluation.json").read_text())
+    assert kept == {k: v for k, v in newest.items()} and not list(copy.glob("*.tmp"))
+
+
 def test_brax_viewer_and_video_of_an_episode(tmp_path):
     """The render pieces on a short Brax episode, without a training run (that is the slow test below)."""
     from brax.io import html
@@ -498,10 +548,41 @@ def test_brax_viewer_and_video_of_an_episode(tmp_path):
     assert page.startswith("<!DOCTYPE html>") and "var system" in page
     from PIL import Image  # this machine renders with EGL: one frame per step, a scene that moves
 
-    video = Image.open(_write_video(env, states, tmp_path))
+    video = Image.open(tmp_path / _write_video(env, states, tmp_path))
     frames = [np.asarray(video.seek(i) or video.convert("RGB")) for i in range(video.n_frames)]
     assert len(frames) == 13 and frames[0].shape == (240, 320, 3)
     assert np.ptp(frames[0]) > 0 and any(np.any(f != frames[0]) for f in frames[1:])
+
+
+def test_the_brax_render_steps_the_episode_as_training_does_with_its_action_repeat(tmp_path, monkeypatch):
+    """env.action_repeat=2: the render holds each action for two simulator steps and stops at episode_length
+    simulator steps, as EpisodeWrapper stepped the run. Reference: the raw env stepped by hand the same way."""
+    import types
+
+    import tqc_jax.evaluate as evaluate_module
+
+    monkeypatch.setattr(evaluate_module, "_write_video", lambda *a, **k: None)  # the viewer alone
+    policy = lambda params, stats, obs: jnp.clip(4.0 * obs[:, 1:2], -1.0, 1.0)  # noqa: E731 - reacts to each obs
+    trainer = types.SimpleNamespace(policy=policy)
+    state = types.SimpleNamespace(agent=types.SimpleNamespace(actor_params=None), obs_stats=None)
+    cfg = {"env": {"name": "inverted_pendulum", "backend": "positional", "episode_length": 7, "action_repeat": 2}}
+    out = evaluate_module._render(tmp_path, cfg, trainer, state, seed=3, suffix="_lane2")
+    assert out == {"html": "render_lane2.html", "steps": 7} and (tmp_path / "render_lane2.html").exists()
+    from brax.io import html
+
+    env = envs.make_single("inverted_pendulum", "positional")
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    pages = {}
+    for repeat in (2, 1):
+        s = reset(jax.random.key(3))
+        states = [s.pipeline_state]
+        for t in range(7):
+            action = policy(None, None, s.obs[None])[0] if t % repeat == 0 else action
+            s = step(s, action)
+            states.append(s.pipeline_state)
+        pages[repeat] = html.render(env.sys.tree_replace({"opt.timestep": env.dt}), states)
+    assert pages[2] != pages[1]  # holding each action for two steps is another episode
+    assert (tmp_path / "render_lane2.html").read_text() == pages[2]
 
 
 @pytest.mark.slow
@@ -511,12 +592,12 @@ def test_brax_html_render(tmp_path):
     run_dir = run(tiny_cfg(tmp_path / "ip", "env=inverted_pendulum", "total_env_steps=64", "eval_every=64",
                            "checkpoint_every=64", "env.episode_length=20"))
     result = evaluate(run_dir, episodes=2, render=True)
-    html = Path(result["render"]["html"]).read_text()
+    html = (run_dir / result["render"]["html"]).read_text()
     assert html.startswith("<!DOCTYPE html>") and "Brax visualizer" in html and "var system" in html
     assert len(html) > 2000  # the compressed system and trajectory are embedded
     from PIL import Image  # this machine renders with EGL: a video of the episode, one frame per step
 
-    video = Image.open(result["render"]["video"])
+    video = Image.open(run_dir / result["render"]["video"])
     frames = [np.asarray(video.seek(i) or video.convert("RGB")) for i in range(video.n_frames)]
     assert len(frames) == result["render"]["steps"] + 1 and frames[0].shape == (240, 320, 3)
     assert np.ptp(frames[0]) > 0 and any(np.any(f != frames[0]) for f in frames[1:])  # a scene, and it moves

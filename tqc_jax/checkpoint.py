@@ -10,6 +10,7 @@ half-written checkpoint in place of a good one.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -118,7 +119,12 @@ def saved_shapes(template: Any) -> dict[str, tuple]:
 
 def stored_shapes(path: str | Path) -> dict[str, tuple]:
     """The arrays (name -> shape) a checkpoint written by `save` holds, read from its metadata alone."""
+    if not is_complete(path):
+        raise ValueError(f"checkpoint {path} is incomplete (no {' or '.join(_COMPLETE)}: a partial copy?) or not "
+                         "a checkpoint")
     meta = ocp.PyTreeCheckpointer().metadata(Path(path).resolve()).item_metadata
+    if meta is None:
+        raise ValueError(f"checkpoint {path} holds no array metadata: it is incomplete or not written by tqc_jax")
     return {k: tuple(v.shape) for k, v in (meta.tree if hasattr(meta, "tree") else meta).items()}
 
 
@@ -131,10 +137,34 @@ class _Leaf:
         self.number = number
 
 
-def latest(directory: str | Path) -> tuple[int, Path] | None:
-    """(step, path) of the newest complete checkpoint in `directory`, or None."""
+_COMPLETE = ("_CHECKPOINT_METADATA", "_METADATA")  # orbax writes them last; a partial copy (rsync, scp) may lack them
+
+
+def is_complete(path: str | Path) -> bool:
+    """Whether a `step_N` directory holds a whole checkpoint as orbax finishes one (orbax renames its temporary
+    folder when done, so only a copy or a filesystem without atomic renames leaves one without them)."""
+    return all((Path(path) / name).is_file() for name in _COMPLETE)
+
+
+def steps(directory: str | Path) -> list[tuple[int, Path]]:
+    """(step, path) of every complete checkpoint in `directory`, oldest first."""
     directory = Path(directory)
     if not directory.is_dir():
-        return None
-    steps = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _STEP_DIR.match(p.name)) and p.is_dir()]
-    return max(steps) if steps else None
+        return []
+    return sorted((int(m.group(1)), p) for p in directory.iterdir()
+                  if (m := _STEP_DIR.match(p.name)) and p.is_dir() and is_complete(p))
+
+
+def latest(directory: str | Path) -> tuple[int, Path] | None:
+    """(step, path) of the newest complete checkpoint in `directory`, or None; newer incomplete ones (a partial
+    copy) are skipped, with a warning naming them."""
+    directory = Path(directory)
+    found = steps(directory)
+    newest = found[-1][0] if found else -1
+    skipped = [] if not directory.is_dir() else sorted(
+        p.name for p in directory.iterdir()
+        if (m := _STEP_DIR.match(p.name)) and p.is_dir() and int(m.group(1)) > newest and not is_complete(p))
+    if skipped:
+        warnings.warn(f"{directory}: {', '.join(skipped)} incomplete (no {' or '.join(_COMPLETE)}), skipped; "
+                      f"the newest complete checkpoint is {found[-1][1].name if found else 'none'}", stacklevel=2)
+    return found[-1] if found else None

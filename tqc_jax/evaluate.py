@@ -1,7 +1,8 @@
 """`python -m tqc_jax.evaluate run_dir=RUN episodes=10 render=true`: evaluate a run's newest policy.
 
 Prints mean, std, min and max episode return and length of the deterministic policy over
-`episodes` episodes, writes RUN/evaluation.json, and with render=true one episode of the policy:
+`episodes` episodes (of the checkpoint at env step N with step=N), writes RUN/evaluation.json (with the
+checkpoint's step, the seed and the lane), and with render=true one episode of the policy:
   - Brax environments: a browser-viewable Brax HTML viewer (RUN/render.html), and a video rendered
     with MuJoCo's renderer where an OpenGL backend is available;
   - gymnasium environments (BipedalWalker, the MuJoCo v5 tasks, `env=gym env.id=...`): a video from
@@ -22,6 +23,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 import json
 import math
+import numbers
 import sys
 from collections.abc import Iterable
 from pathlib import Path
@@ -34,35 +36,58 @@ import envs
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0,
-             lane: int = 0) -> dict[str, Any]:
-    """`episodes` deterministic episodes of the newest checkpoint's policy; `lane`: which seed of a host
-    run with lanes (num_seeds > 1), written to evaluation.json (evaluation_lane<k>.json for lane k > 0)."""
+             lane: int = 0, step: int | None = None) -> dict[str, Any]:
+    """`episodes` deterministic episodes of the newest checkpoint's policy (of `checkpoints/step_{step}`'s where
+    `step` is given); `lane`: which seed of a host run with lanes (num_seeds > 1). Written to evaluation.json
+    (evaluation_lane<k>.json for lane k > 0) as soon as the statistics are known, and again with the render's
+    files (render.*, render_lane<k>.* for lane k > 0, named relative to the run directory) where `render`."""
     run_dir = Path(run_dir)
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes={episodes!r} is invalid: must be a positive integer")
+    episodes = _count("episodes", episodes, 1)
+    seed, lane = _count("seed", seed, 0), _count("lane", lane, 0)
+    step = None if step is None else _count("step", step, 0)
     from tqc_jax.run import close_envs, load_run
 
-    cfg, trainer, step, state = load_run(run_dir, episodes, lane)  # a gymnasium run's training env is not made
+    cfg, trainer, at, state = load_run(run_dir, episodes, lane, step)  # a gymnasium run's training env is not made
     try:
         result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
     finally:
         close_envs(trainer)
-    result.update(checkpoint_step=step, episodes=episodes)
-    if lane:
-        result.update(lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)
+    result.update(checkpoint_step=at, episodes=episodes, seed=seed, lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)
+    path = run_dir / ("evaluation.json" if not lane else f"evaluation_lane{lane}.json")
+    _write_json(path, result)  # the finished statistics are kept whatever the render does
     if render:
-        result["render"] = _render(run_dir, cfg, trainer, state, seed)
-    (run_dir / ("evaluation.json" if not lane else f"evaluation_lane{lane}.json")).write_text(json.dumps(result, indent=2))
+        result["render"] = _render(run_dir, cfg, trainer, state, seed, "" if not lane else f"_lane{lane}")
+        _write_json(path, result)
     return result
 
 
-def _render(run_dir: Path, cfg: dict, trainer, state, seed: int) -> str | None:
-    """One episode of the raw env, policy deterministic; an HTML viewer where the env is Brax's."""
+def _count(field: str, value: Any, lo: int) -> int:
+    """`value` as an int >= lo (a Python or NumPy integer, not a bool), else an error naming `field`."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
+        raise ValueError(f"{field}={value!r} is invalid: must be an integer >= {lo}")
+    return int(value)
+
+
+def _write_json(path: Path, result: dict) -> None:
+    """Atomically (a whole file or the old one, never half of one); a directory that cannot be written to (a shared,
+    read-only run) is said, and the result is still returned and printed."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(result, indent=2))
+        os.replace(tmp, path)
+    except OSError as err:
+        print(f"evaluate: could not write {path} ({type(err).__name__}: {err}); the result is printed only",
+              flush=True)
+
+
+def _render(run_dir: Path, cfg: dict, trainer, state, seed: int, suffix: str = "") -> dict | None:
+    """One episode of the raw env, policy deterministic; an HTML viewer where the env is Brax's. Files are
+    RUN/render{suffix}.*; their names in the result are relative to the run directory."""
     env_cfg = cfg["env"]
     from envs import gym_envs
 
     if gym_envs.is_gym(env_cfg["name"]):
-        return _render_gym(run_dir, env_cfg, trainer, state, seed)
+        return _render_gym(run_dir, env_cfg, trainer, state, seed, suffix)
     from tqc_jax.run import env_options
 
     env = envs.make_single(env_cfg["name"], env_cfg.get("backend"), **env_options(env_cfg))  # e.g. playground's task
@@ -83,14 +108,15 @@ def _render(run_dir: Path, cfg: dict, trainer, state, seed: int) -> str | None:
         states.append(env_state.pipeline_state)  # every simulator step: the viewer and video play at real speed
         if float(env_state.done) > 0:
             break
-    path = run_dir / "render.html"
+    path = run_dir / f"render{suffix}.html"
     path.write_text(html.render(env.sys.tree_replace({"opt.timestep": env.dt}), states))
-    video = _write_video(env, states, run_dir)
-    out = dict(html=str(path), steps=len(states) - 1)
+    video = _write_video(env, states, run_dir, suffix)
+    out = dict(html=path.name, steps=len(states) - 1)
     return dict(out, video=video) if video else out
 
 
-def _write_video(env, states: list, run_dir: Path, height: int = 240, width: int = 320) -> str | None:
+def _write_video(env, states: list, run_dir: Path, suffix: str = "", height: int = 240,
+                 width: int = 320) -> str | None:
     """Frames from MuJoCo's renderer, one per env step; None (with the reason printed) where none can render."""
     try:
         from brax.io import image
@@ -99,10 +125,10 @@ def _write_video(env, states: list, run_dir: Path, height: int = 240, width: int
     except Exception as err:  # no OpenGL backend (no EGL/OSMesa, no display): the HTML viewer still stands
         print(f"render: no video, MuJoCo's renderer is unavailable here ({type(err).__name__}: {err})", flush=True)
         return None
-    return _save_frames(frames, 1.0 / float(env.dt), run_dir)
+    return _save_frames(frames, 1.0 / float(env.dt), run_dir, suffix)
 
 
-def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int) -> dict | None:
+def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int, suffix: str = "") -> dict | None:
     """One deterministic episode of a gymnasium run's env (one copy, reset with `seed`), each frame drawn by the
     env's own rgb_array renderer and written as it comes (a Hardcore episode is up to 2,000 frames of 600x400);
     None, with the reason printed, where the env cannot render here (no pygame, no OpenGL backend)."""
@@ -133,7 +159,7 @@ def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int) -> dict
 
     try:
         fps = float(single.metadata.get("render_fps") or 30)
-        video = _save_frames(frames(), fps, run_dir)
+        video = _save_frames(frames(), fps, run_dir, suffix)
     except Exception as err:  # pygame missing (gymnasium's DependencyNotInstalled), no OpenGL backend, ...
         print(f"render: no video, env={env_cfg['name']}'s renderer is unavailable here ({type(err).__name__}: {err})",
               flush=True)
@@ -143,13 +169,14 @@ def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int) -> dict
     return dict(video=video, steps=episode["steps"], episode_return=episode["return"])
 
 
-def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_max_width: int = 320) -> str:
-    """RUN/render.mp4 through imageio's ffmpeg writer, frames streamed; where that writer is missing, an animated
-    RUN/render.gif with Pillow (frames scaled down to at most `gif_max_width` wide and paletted as they come,
-    since a GIF is built in memory)."""
+def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, suffix: str = "",
+                 gif_max_width: int = 320) -> str:
+    """RUN/render{suffix}.mp4 through imageio's ffmpeg writer, frames streamed; where that writer is missing, an
+    animated RUN/render{suffix}.gif with Pillow (frames scaled down to at most `gif_max_width` wide and paletted as
+    they come, since a GIF is built in memory). Returns the file's name (relative to the run directory)."""
     frames = iter(frames)
     first = np.asarray(next(frames))
-    path, writer = run_dir / "render.mp4", None
+    path, writer = run_dir / f"render{suffix}.mp4", None
     try:
         import imageio.v2 as imageio
 
@@ -167,7 +194,7 @@ def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_ma
         with writer:
             for frame in frames:
                 writer.append_data(np.asarray(frame))
-        return str(path)
+        return path.name
     from PIL import Image
 
     def small(frame) -> Image.Image:
@@ -176,12 +203,12 @@ def _save_frames(frames: Iterable[np.ndarray], fps: float, run_dir: Path, gif_ma
             image = image.resize((gif_max_width, round(image.height * gif_max_width / image.width)))
         return image.convert("P", palette=Image.Palette.ADAPTIVE)  # a third of RGB's memory; GIF is paletted anyway
 
-    path = run_dir / "render.gif"
+    path = run_dir / f"render{suffix}.gif"
     every, kept_fps = gif_timing(fps)
     images = [small(first)] + [small(frame) for i, frame in enumerate(frames, 1) if i % every == 0]
     images[0].save(path, save_all=True, append_images=images[1:], duration=gif_durations(len(images), kept_fps),
                    loop=0)
-    return str(path)
+    return path.name
 
 
 def gif_timing(fps: float) -> tuple[int, float]:
@@ -198,7 +225,7 @@ def gif_durations(n: int, fps: float) -> list[int]:
     return [b - a for a, b in zip(ends, ends[1:])]
 
 
-USAGE = "usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0]"
+USAGE = "usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0] [step=N]"
 
 
 def _int_arg(args: dict, key: str, default: int, lo: int) -> int:
@@ -225,20 +252,24 @@ def main(argv: list[str] | None = None) -> None:
     if loose:
         raise SystemExit(f"arguments are key=value (no flags): {loose}\n{USAGE}")
     args = dict(a.split("=", 1) for a in argv)
-    unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane"}
+    unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane", "step"}
     if unknown or "run_dir" not in args:
         raise SystemExit(f"{USAGE}{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
     saved = Path(args["run_dir"]) / "config.yaml"
     if not saved.exists():
         raise SystemExit(f"run_dir={args['run_dir']!r} is not a run directory: it has no config.yaml")
     episodes, seed, lane = _int_arg(args, "episodes", 10, 1), _int_arg(args, "seed", 0, 0), _int_arg(args, "lane", 0, 0)
+    step = _int_arg(args, "step", 0, 0) if "step" in args else None
     render = _bool_arg(args, "render")
     from omegaconf import OmegaConf  # the CLI, not the library function, shares the training run's compiled programs
 
     from tqc_jax.run import use_compilation_cache
 
     use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
-    result = evaluate(args["run_dir"], episodes, render, seed, lane)
+    try:
+        result = evaluate(args["run_dir"], episodes, render, seed, lane, step)
+    except ValueError as err:  # a wrong lane or step, a run without checkpoints: the message, not a traceback
+        raise SystemExit(f"{err}\n{USAGE}") from None
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "
           f"return {result['eval_return_mean']:.1f} ± {result['eval_return_std']:.1f} "
           f"[{result['eval_return_min']:.1f}, {result['eval_return_max']:.1f}], "
@@ -247,7 +278,7 @@ def main(argv: list[str] | None = None) -> None:
     render = result.get("render") or {}
     for kind in ("html", "video"):
         if render.get(kind):
-            print(f"{kind}: {render[kind]}")
+            print(f"{kind}: {Path(args['run_dir']) / render[kind]}")
     if "episode_return" in render:
         print(f"rendered episode: {render['steps']} steps, return {render['episode_return']:.1f}")
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any, Callable, NamedTuple
 
@@ -224,7 +225,7 @@ def check_lane(index: int, cfg: HostConfig) -> None:
     if cfg.num_seeds == 1:
         if index != 0:
             raise ValueError(f"lane={index} is invalid: this run has one seed (lane 0)")
-    elif isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < cfg.num_seeds:
+    elif isinstance(index, bool) or not isinstance(index, numbers.Integral) or not 0 <= index < cfg.num_seeds:
         raise ValueError(f"lane={index!r} is invalid: this run's lanes are 0..{cfg.num_seeds - 1} "
                          f"(seeds {cfg.seed}..{cfg.seed + cfg.num_seeds - 1})")
 

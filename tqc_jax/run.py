@@ -898,13 +898,17 @@ class LoadedAgent(NamedTuple):
 def load_state(run_dir: Path, trainer: Any, train_cfg: Any, lane: int = 0,
                step: int | None = None) -> tuple[int, LoadedAgent]:
     """(step, agent and normaliser) of a run's newest checkpoint, or of `checkpoints/step_{step}` where `step`
-    is given (the caller checks it exists); of a host run with lanes, lane `lane`'s (the run of seed
+    is given (an error lists the run's steps where it has none); of a host run with lanes, lane `lane`'s (the run of seed
     `seed + lane`), shaped as a one-seed run's. Read with `checkpoint.restore_part` against the state's shapes
     alone: the replay buffer (gigabytes for a 1M-transition humanoid) is neither read nor allocated."""
     found = checkpoint.latest(run_dir / "checkpoints") if step is None else \
         (step, run_dir / "checkpoints" / f"step_{step}")
     if found is None:
         raise ValueError(f"run_dir={str(run_dir)!r} has no checkpoint in {run_dir / 'checkpoints'}")
+    if not checkpoint.is_complete(found[1]):
+        have = [at for at, _ in checkpoint.steps(run_dir / "checkpoints")]
+        raise ValueError(f"step={step!r} is invalid: {run_dir / 'checkpoints'} has no complete checkpoint of that step; "
+                         f"it has steps {have or 'none'}")
     if isinstance(train_cfg, HostConfig):
         host_loop.check_lane(lane, train_cfg)  # an invalid lane fails before the restore
     elif lane != 0:
@@ -937,6 +941,9 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
         raise ValueError(f"run_dir={str(run_dir)!r} is not a run directory: it has no config.yaml")
     cfg = OmegaConf.to_container(OmegaConf.load(Path(run_dir) / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
+    if cfg.get("env", {}).get("vectorization") == "async" and (eval_envs == 1 or eval_envs > usable_cpus()):
+        cfg["env"]["vectorization"] = "sync"  # a process per episode, or one just for the sizes: in this one (the
+        # episodes are the same; a sync vector env steps its copies one after another)
     # evaluated in line, on the default device: nothing trains beside it, and the episodes are the same either way
     # (an evaluation's episodes do not depend on its shards, `train.make_trainer`'s evaluate_actor)
     for key, default in (("eval_device", None), ("eval_shards", "auto")):
@@ -951,15 +958,25 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
     return cfg, trainer, step, loaded
 
 
-def load_policy(run_dir: str | Path, lane: int = 0):
-    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint; of a host
-    run with lanes (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). The replay buffer in
-    the checkpoint is neither read nor allocated (`load_state`)."""
+def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
+    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint, or from
+    `checkpoints/step_{step}`; of a host run with lanes (num_seeds > 1), the policy of lane `lane` (seed
+    `seed + lane`). It takes one observation (obs_size,) or a batch (..., obs_size); another last axis is
+    refused with the sizes. The replay buffer in the checkpoint is neither read nor allocated (`load_state`)."""
     # the policy needs no env: a gymnasium run's one eval env gives the sizes, then closes
-    _, trainer, _, loaded = load_run(Path(run_dir), 1, lane)
+    _, trainer, _, loaded = load_run(Path(run_dir), 1, lane, step)
     close_envs(trainer)
     actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
-    return jax.jit(lambda obs: trainer.policy(actor_params, stats, jnp.asarray(obs)))
+    size = int(stats.mean.shape[-1])
+
+    def policy(obs):
+        obs = jnp.asarray(obs)
+        if obs.ndim == 0 or obs.shape[-1] != size:  # at trace time: the shapes are static
+            raise ValueError(f"obs has shape {tuple(obs.shape)}: this run's policy takes ({size},) or (..., {size}) "
+                             f"observations (run_dir={str(run_dir)!r})")
+        return trainer.policy(actor_params, stats, obs)
+
+    return jax.jit(policy)
 
 
 def _resume_override(arg: str) -> str:
