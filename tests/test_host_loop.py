@@ -559,9 +559,10 @@ def test_loading_an_async_run_steps_its_evaluation_in_this_process(lanes_run, tm
     result = evaluate(run_dir, episodes=many, lane=1)
     assert made == [(1, "sync"), (many, "sync")]
     made.clear()
-    evaluate(run_dir, episodes=2, lane=1)  # within the cores: as trained
+    short = evaluate(run_dir, episodes=2, lane=1, episode_length=20)  # within the cores: as trained
     assert made == [(2, "async")] if usable_cpus() >= 2 else [(2, "sync")]
     assert result["episodes"] == many
+    assert (result["episode_length"], short["episode_length"], short["eval_length_max"]) == (None, 20, 20)
 
 
 def test_lanes_resume_per_seed_and_load_each_lanes_policy(lanes_run):

@@ -499,6 +499,11 @@ def test_evaluate_and_load_policy_pick_a_checkpoint_and_keep_the_result_whatever
     assert (old["checkpoint_step"], old["episodes"], old["seed"], old["lane"]) == (128, 3, 2, 0)
     newest = evaluate(run_dir, episodes=np.int64(3), seed=np.int64(2))  # a sweep's NumPy integers
     assert newest["checkpoint_step"] == 384 and newest["eval_return_mean"] != old["eval_return_mean"]
+    assert newest["episode_length"] == old["episode_length"] == 50  # the run's
+    main([f"run_dir={run_dir}", "episodes=3", "seed=2", "episode_length=7"])  # pendulum never ends: 7 steps each
+    short = json.loads((run_dir / "evaluation.json").read_text())
+    assert (short["episode_length"], short["eval_length_mean"], short["eval_length_max"]) == (7, 7, 7)
+    assert short["eval_return_mean"] > newest["eval_return_mean"]  # 7 steps of pendulum's negative rewards, not 50
     obs = np.asarray(jax.random.normal(jax.random.key(0), (5, 3)))
     assert not np.allclose(load_policy(run_dir, step=128)(obs), load_policy(run_dir)(obs))
     np.testing.assert_allclose(load_policy(run_dir)(obs[0]), load_policy(run_dir)(obs)[0], atol=1e-6)  # one or a batch

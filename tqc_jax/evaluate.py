@@ -1,7 +1,8 @@
 """`python -m tqc_jax.evaluate run_dir=RUN episodes=10 render=true`: evaluate a run's newest policy.
 
 Prints mean, std, min and max episode return and length of the deterministic policy over
-`episodes` episodes (of the checkpoint at env step N with step=N), writes RUN/evaluation.json (with the
+`episodes` episodes (of the checkpoint at env step N with step=N; episode_length=N sets the episodes' time
+limit instead of the run's), writes RUN/evaluation.json (with the
 checkpoint's step, the seed and the lane), and with render=true one episode of the policy:
   - Brax environments: a browser-viewable Brax HTML viewer (RUN/render.html), and a video rendered
     with MuJoCo's renderer where an OpenGL backend is available;
@@ -36,23 +37,27 @@ import envs
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0,
-             lane: int = 0, step: int | None = None) -> dict[str, Any]:
+             lane: int = 0, step: int | None = None, episode_length: int | None = None) -> dict[str, Any]:
     """`episodes` deterministic episodes of the newest checkpoint's policy (of `checkpoints/step_{step}`'s where
-    `step` is given); `lane`: which seed of a host run with lanes (num_seeds > 1). Written to evaluation.json
+    `step` is given), each up to the run's `env.episode_length` (or `episode_length`'s) steps; `lane`: which
+    seed of a host run with lanes (num_seeds > 1). Written to evaluation.json
     (evaluation_lane<k>.json for lane k > 0) as soon as the statistics are known, and again with the render's
     files (render.*, render_lane<k>.* for lane k > 0, named relative to the run directory) where `render`."""
     run_dir = Path(run_dir)
     episodes = _count("episodes", episodes, 1)
     seed, lane = _count("seed", seed, 0), _count("lane", lane, 0)
     step = None if step is None else _count("step", step, 0)
+    episode_length = None if episode_length is None else _count("episode_length", episode_length, 1)
     from tqc_jax.run import close_envs, load_run
 
-    cfg, trainer, at, state = load_run(run_dir, episodes, lane, step)  # a gymnasium run's training env is not made
+    # a gymnasium run's training env is not made
+    cfg, trainer, at, state = load_run(run_dir, episodes, lane, step, episode_length)
     try:
         result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
     finally:
         close_envs(trainer)
-    result.update(checkpoint_step=at, episodes=episodes, seed=seed, lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)
+    result.update(checkpoint_step=at, episodes=episodes, episode_length=cfg["env"].get("episode_length"), seed=seed,
+                  lane=lane, run_seed=int(cfg.get("seed", 0)) + lane)
     path = run_dir / ("evaluation.json" if not lane else f"evaluation_lane{lane}.json")
     _write_json(path, result)  # the finished statistics are kept whatever the render does
     if render:
@@ -225,7 +230,8 @@ def gif_durations(n: int, fps: float) -> list[int]:
     return [b - a for a, b in zip(ends, ends[1:])]
 
 
-USAGE = "usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0] [step=N]"
+USAGE = ("usage: python -m tqc_jax.evaluate run_dir=RUN [episodes=10] [render=true] [seed=0] [lane=0] [step=N] "
+         "[episode_length=N]")
 
 
 def _int_arg(args: dict, key: str, default: int, lo: int) -> int:
@@ -252,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
     if loose:
         raise SystemExit(f"arguments are key=value (no flags): {loose}\n{USAGE}")
     args = dict(a.split("=", 1) for a in argv)
-    unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane", "step"}
+    unknown = set(args) - {"run_dir", "episodes", "render", "seed", "lane", "step", "episode_length"}
     if unknown or "run_dir" not in args:
         raise SystemExit(f"{USAGE}{f'; unknown keys {sorted(unknown)}' if unknown else ''}")
     saved = Path(args["run_dir"]) / "config.yaml"
@@ -260,6 +266,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"run_dir={args['run_dir']!r} is not a run directory: it has no config.yaml")
     episodes, seed, lane = _int_arg(args, "episodes", 10, 1), _int_arg(args, "seed", 0, 0), _int_arg(args, "lane", 0, 0)
     step = _int_arg(args, "step", 0, 0) if "step" in args else None
+    episode_length = _int_arg(args, "episode_length", 1, 1) if "episode_length" in args else None
     render = _bool_arg(args, "render")
     from omegaconf import OmegaConf  # the CLI, not the library function, shares the training run's compiled programs
 
@@ -267,7 +274,7 @@ def main(argv: list[str] | None = None) -> None:
 
     use_compilation_cache(OmegaConf.load(saved).get("compilation_cache"))
     try:
-        result = evaluate(args["run_dir"], episodes, render, seed, lane, step)
+        result = evaluate(args["run_dir"], episodes, render, seed, lane, step, episode_length)
     except ValueError as err:  # a wrong lane or step, a run without checkpoints: the message, not a traceback
         raise SystemExit(f"{err}\n{USAGE}") from None
     print(f"episodes {result['episodes']} (checkpoint at {result['checkpoint_step']} env steps): "

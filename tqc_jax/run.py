@@ -930,17 +930,21 @@ def close_envs(trainer: Any, env: Any = None) -> None:
             e.close()
 
 
-def load_run(run_dir: Path, eval_envs: int, lane: int = 0,
-             step: int | None = None) -> tuple[dict, Any, int, LoadedAgent]:
+def load_run(run_dir: Path, eval_envs: int, lane: int = 0, step: int | None = None,
+             episode_length: int | None = None) -> tuple[dict, Any, int, LoadedAgent]:
     """(config, trainer with `eval_envs` eval envs, step, agent and normaliser) of a run's newest checkpoint
-    (or of `step`'s, as `load_state`), for `load_policy` and `evaluate`: no training env of a gymnasium run is made (`build(train_env=False)`); the
-    caller closes the eval env (`close_envs`), which is closed here where the load fails."""
+    (or of `step`'s, as `load_state`), for `load_policy` and `evaluate`: no training env of a gymnasium run is
+    made (`build(train_env=False)`); the caller closes the eval env (`close_envs`), which is closed here where
+    the load fails. `episode_length`: the eval envs' time limit instead of the run's (the config returned says
+    which was used)."""
     from omegaconf import OmegaConf
 
     if not (Path(run_dir) / "config.yaml").exists():
         raise ValueError(f"run_dir={str(run_dir)!r} is not a run directory: it has no config.yaml")
     cfg = OmegaConf.to_container(OmegaConf.load(Path(run_dir) / "config.yaml"), resolve=True)
     cfg["eval_envs"] = eval_envs
+    if episode_length is not None:
+        cfg["env"]["episode_length"] = episode_length
     if cfg.get("env", {}).get("vectorization") == "async" and (eval_envs == 1 or eval_envs > usable_cpus()):
         cfg["env"]["vectorization"] = "sync"  # a process per episode, or one just for the sizes: in this one (the
         # episodes are the same; a sync vector env steps its copies one after another)
