@@ -6,6 +6,8 @@
 # (H100, issue 2). Two lanes, or processes sharing the GPU, do not fit in one call (BENCHMARKS.md, session 15).
 # 16 async envs, step by step (HK=100 for scan mode). SEED picks the seed (default 0); N_STEP the n-step returns
 # (default 1, the preset). The run stops at 1000 episodes or at the call's limit, whichever comes first.
+# Since session 28 the preset is gymnasium's BipedalWalkerHardcore-v3 with its 2,000-step limit; every Hardcore run
+# before it had v3's 1,600 (BipedalWalker-v3 with hardcore=True): a walker that survives now runs 400 steps longer.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 L=${LIMIT:-570}
