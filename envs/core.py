@@ -38,11 +38,12 @@ class Env(Protocol):
     def step(self, state: Any, action: jax.Array) -> Any: ...
 
 
-def count(field: str, value: Any) -> int:
-    """`value` as a positive int (a Python or NumPy integer, a sweep's `np.arange`; not a bool), else an error
-    naming `field`."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ValueError(f"{field}={value!r} is invalid: must be a positive integer")
+def count(field: str, value: Any, lo: int = 1) -> int:
+    """`value` as an int >= lo, by default a positive one (a Python or NumPy integer, a sweep's `np.arange`; not a
+    bool), else an error naming `field`."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
+        raise ValueError(f"{field}={value!r} is invalid: must be "
+                         + ("a positive integer" if lo == 1 else f"an integer >= {lo}"))
     return int(value)
 
 

@@ -24,7 +24,6 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 import json
 import math
-import numbers
 import sys
 from collections.abc import Iterable
 from pathlib import Path
@@ -34,6 +33,7 @@ import jax
 import numpy as np
 
 import envs
+from envs.core import count
 
 
 def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed: int = 0,
@@ -44,10 +44,10 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
     (evaluation_lane<k>.json for lane k > 0) as soon as the statistics are known, and again with the render's
     files (render.*, render_lane<k>.* for lane k > 0, named relative to the run directory) where `render`."""
     run_dir = Path(run_dir)
-    episodes = _count("episodes", episodes, 1)
-    seed, lane = _count("seed", seed, 0), _count("lane", lane, 0)
-    step = None if step is None else _count("step", step, 0)
-    episode_length = None if episode_length is None else _count("episode_length", episode_length, 1)
+    episodes = count("episodes", episodes)
+    seed, lane = count("seed", seed, 0), count("lane", lane, 0)
+    step = None if step is None else count("step", step, 0)
+    episode_length = None if episode_length is None else count("episode_length", episode_length)
     from tqc_jax.run import close_envs, load_run
 
     # a gymnasium run's training env is not made
@@ -64,13 +64,6 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
         result["render"] = _render(run_dir, cfg, trainer, state, seed, "" if not lane else f"_lane{lane}")
         _write_json(path, result)
     return result
-
-
-def _count(field: str, value: Any, lo: int) -> int:
-    """`value` as an int >= lo (a Python or NumPy integer, not a bool), else an error naming `field`."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
-        raise ValueError(f"{field}={value!r} is invalid: must be an integer >= {lo}")
-    return int(value)
 
 
 def _write_json(path: Path, result: dict) -> None:
