@@ -6,7 +6,7 @@ defaults:          # later entries win: an env's preset overrides the algorithm'
   - override hydra/job_logging: stdout   # no log file in the working directory
 
 seed: 0
-run_dir: null            # default: runs/<env>_<algo>_<date-time>
+run_dir: null            # default: runs/<env>_<algo>_s<seed>_<date-time> (_2, _3, ... where taken)
 resume: null             # a run directory: continue its latest checkpoint
 eval_every: 10000        # env steps
 eval_envs: 16
@@ -48,6 +48,9 @@ host_scan_steps: auto     # K > 0: K vector steps per jitted call, each env step
 hydra:
   run:
     dir: .
+  sweep:                  # -m: the sweep's record (multirun.yaml) under runs/, no empty per-job folders; each job
+    dir: runs/multirun_${now:%Y%m%d-%H%M%S}   # writes to its own run_dir
+    subdir: .
   output_subdir: null
   job:
     chdir: false

@@ -858,6 +858,7 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
     assert "interrupted at env step" in out, out[-3000:]
     found = checkpoint.latest(run_dir / "checkpoints")
     assert found is not None and found[0] > 0  # the only checkpoint: the one the interrupt wrote
+    assert (run_dir / "learning_curve.png").exists()  # drawn from the rows written before the interrupt
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert found[0] >= int(rows[-1]["env_steps"])
     more = str(found[0] + (512 if loop == "on-device" else 100))
@@ -879,6 +880,57 @@ def test_the_default_run_dir_names_env_algo_and_seed(tmp_path, monkeypatch):
     run_dir = run(cfg)
     assert run_dir.parent == Path("runs") and run_dir.name.startswith("pendulum_tqc_s3_")
     assert (tmp_path / run_dir / "metrics.csv").exists()
+    import time
+
+    monkeypatch.setattr(time, "strftime", lambda fmt, *a: "20261220-120000")  # runs started in the same second
+    first, second = run(cfg), run(cfg)
+    assert (first.name, second.name) == ("pendulum_tqc_s3_20261220-120000", "pendulum_tqc_s3_20261220-120000_2")
+    assert (tmp_path / second / "metrics.csv").exists()
+    refused = OmegaConf.to_container(cfg, resolve=True)
+    refused["batch_size"] = 5000  # more than buffer_capacity: refused once its directory is made
+    with pytest.raises(ValueError, match="batch_size=5000 is invalid"):
+        run(refused)
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == sorted([run_dir.name, first.name, second.name])
+
+
+def test_a_sweep_with_one_run_dir_for_all_its_jobs_is_refused_before_any_runs():
+    from tqc_jax.run import _refuse_one_run_dir_for_a_sweep as refuse
+
+    with pytest.raises(SystemExit, match=r"run_dir='X' is one directory for every job of this sweep .* "
+                                         r"'run_dir=X/\$\{hydra:job.num\}'"):
+        refuse(["-m", "seed=0,1", "run_dir=X"])
+    for fine in (["-m", "seed=0,1", "run_dir=X/${hydra:job.num}"], ["-m", "run_dir=a,b"], ["seed=1", "run_dir=X"],
+                 ["--multirun", "seed=0,1"]):
+        refuse(fine)
+
+
+def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch):
+    """A run that stops with an error after its first evaluation (here a fault in the 12th iteration; an eval at
+    256 env steps, the 8th) still leaves its PNG, from the rows written; a plot that fails says so and the run's
+    own error stands."""
+    import tqc_jax.run as run_module
+
+    real = run_module.compile_concurrently
+
+    def failing_at_call_12(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+        calls = {"n": 0}
+
+        def iteration(state):
+            calls["n"] += 1
+            if calls["n"] == 12:
+                raise RuntimeError("a fault in iteration 12")
+            return trainer.iteration(state)
+
+        return trainer._replace(iteration=iteration)
+
+    monkeypatch.setattr(run_module, "compile_concurrently", failing_at_call_12)
+    with pytest.raises(RuntimeError, match="a fault in iteration 12"):
+        run(tiny_cfg(tmp_path / "f", "eval_every=256", "progress=false"))
+    assert (tmp_path / "f" / "learning_curve.png").stat().st_size > 0
+    monkeypatch.setattr(run_module, "_plot_learning_curve", lambda *a: 1 / 0)
+    with pytest.raises(RuntimeError, match="a fault in iteration 12"):  # not the plot's ZeroDivisionError
+        run(tiny_cfg(tmp_path / "g", "eval_every=256", "progress=false"))
 
 
 def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, monkeypatch, capsys):
@@ -1221,3 +1273,15 @@ def test_source_hash_names_the_code_by_content(tmp_path):
     assert mod.source_hash(tmp_path) == first
     (tmp_path / "configs" / "c.yaml").write_text("k: 2\n")
     assert mod.source_hash(tmp_path) != first
+
+
+def test_the_progress_bar_clears_what_a_longer_line_left_and_says_when_no_evaluation_came_yet(capsys, monkeypatch):
+    from tqc_jax.run import _Progress
+
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    bar = _Progress(total=1000, start=0)
+    bar.show(10, float("nan"))
+    bar.show(1016, -123.4, newline=True)  # the last iteration passed the budget by 16 steps
+    first, second = capsys.readouterr().out.split("\r")[1:]
+    assert "eval return -  ETA" in first and first.endswith("\x1b[K")  # none yet; the rest of the line cleared
+    assert "eval return -123.4" in second and "ETA 0 s\x1b[K\n" in second and "-0" not in second

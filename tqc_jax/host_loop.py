@@ -702,7 +702,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     import time
     from pathlib import Path
 
-    from tqc_jax.run import (_append_csv, _check_finite, _plot_learning_curve, _Progress, _scalars, _steps_at_most,
+    from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
                              save_on_interrupt, save_state)
 
@@ -1084,5 +1084,5 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 e.close()
             except Exception as err:  # noqa: BLE001 - must not replace the run's own outcome
                 _say(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}")
+        plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)  # also of a run stopped early
     print(f"compiled {compiled_programs()} programs (batch sizes used: {trainer.compiled_batch_sizes()})", flush=True)
-    _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)

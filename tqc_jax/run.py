@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import itertools
 import logging
 import math
 import os
@@ -343,8 +344,8 @@ def run(cfg: Any) -> Path:
     check_run_settings(cfg)
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
-    run_dir = Path(resume or cfg.get("run_dir") or
-                   f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_s{cfg.get('seed', 0)}_{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir = Path(resume or cfg.get("run_dir") or _new_run_dir(cfg))
+    made = None if resume or cfg.get("run_dir") else run_dir  # this run's own new (empty) directory
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
                          f"resume={str(run_dir)} to continue it, or choose a new run_dir")
@@ -355,7 +356,12 @@ def run(cfg: Any) -> Path:
         saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
         cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)  # the keys it leaves out are the run's
         check_resume_settings(saved, cfg)
-    trainer, train_cfg, env = build(cfg)
+    try:
+        trainer, train_cfg, env = build(cfg)
+    except BaseException:
+        if made is not None and not any(made.iterdir()):
+            made.rmdir()
+        raise
     try:
         found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -372,6 +378,8 @@ def run(cfg: Any) -> Path:
             _record_resume_config(run_dir, cfg, found[0], saved)
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
         close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
+        if made is not None and made.is_dir() and not any(made.iterdir()):
+            made.rmdir()  # a refused run leaves no directory of its own behind
         raise
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
         host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
@@ -442,8 +450,22 @@ def run(cfg: Any) -> Path:
     finally:
         interrupt.restore()
         log.close()
-    _plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
+        plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)  # also of a run stopped early
     return run_dir
+
+
+def _new_run_dir(cfg: dict) -> Path:
+    """runs/<env>_<algo>_s<seed>_<date-time>, made here: two runs started in the same second (a launcher's jobs,
+    a sweep of fast runs) get their own directories (`_2`, `_3`, ...), never one shared."""
+    base = f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_s{cfg.get('seed', 0)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    for n in itertools.count(1):
+        path = Path(base if n == 1 else f"{base}_{n}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.mkdir()  # atomic: exactly one run makes it
+            return path
+        except FileExistsError:
+            continue
 
 
 # the run's own keys (the loops' settings are checked by TrainConfig / HostConfig, the algorithm's by its config)
@@ -625,19 +647,31 @@ class _Progress:
 
     def show(self, step: int, last_eval: float, newline: bool = False) -> None:
         rate = (step - self.start) / max(time.time() - self.t0, 1e-9)
-        eta = (self.total - step) / max(rate, 1e-9)
+        eta = max(self.total - step, 0) / max(rate, 1e-9)  # the last iteration may pass the budget: 0, not -0
         filled = int(self.width * min(step / self.total, 1.0))
         bar = "#" * filled + "-" * (self.width - filled)
-        text = (f"[{bar}] {step:>10,d}/{self.total:,d}  {rate:,.0f} steps/s  eval return {last_eval:,.1f}  "
+        shown = f"{last_eval:,.1f}" if math.isfinite(last_eval) else "-"  # none yet
+        text = (f"[{bar}] {step:>10,d}/{self.total:,d}  {rate:,.0f} steps/s  eval return {shown}  "
                 f"ETA {eta:,.0f} s")
-        if self.tty:
-            print("\r" + text, end="\n" if newline else "", flush=True)
+        if self.tty:  # \x1b[K clears what a longer line before left to the right of this one
+            print("\r" + text + "\x1b[K", end="\n" if newline else "", flush=True)
         elif newline:
             print(text, flush=True)
 
 
+def plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
+    """`_plot_learning_curve`, called as a run ends however it ends (finished, interrupted, stopped on a NaN): a
+    failure to plot is said and never replaces the run's own outcome."""
+    try:
+        _plot_learning_curve(csv_path, png_path, cfg)
+    except Exception as err:  # noqa: BLE001 - the run's result (its rows, its checkpoint) stands without a plot
+        print(f"no learning-curve PNG ({type(err).__name__}: {err})", flush=True)
+
+
 def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
     """Eval return (mean, min–max band) against env steps and wall-clock, from the whole CSV."""
+    if not csv_path.exists():
+        return
     try:
         import matplotlib
 
@@ -983,6 +1017,21 @@ def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
     return jax.jit(policy)
 
 
+def _refuse_one_run_dir_for_a_sweep(argv: list[str]) -> None:
+    """`-m` with one plain `run_dir=X` for all its jobs: the second job would find the first's run there and stop
+    after the first had trained. Refused before any job runs; a per-job directory is what works."""
+    if not any(a in ("-m", "--multirun") for a in argv):
+        return
+    for a in argv:
+        if a.startswith("run_dir="):
+            value = a.split("=", 1)[1]
+            if not any(c in value for c in (",", "(", "${")):  # not swept, not per job
+                raise SystemExit(f"run_dir={value!r} is one directory for every job of this sweep (-m): the second "
+                                 f"job would find the first's run there. Give each job its own, e.g. "
+                                 f"'run_dir={value}/${{hydra:job.num}}', or leave run_dir out (runs/<env>_<algo>_"
+                                 f"s<seed>_<date-time>)")
+
+
 def _resume_override(arg: str) -> str:
     """A resume's `key=value` as Hydra's `++key=value`: Hydra checks overrides against the default config it
     composes first (env=pendulum), where a key of the run's own env (`env.vectorization` of a gymnasium run, say)
@@ -1008,6 +1057,7 @@ def main() -> None:
 
     if any(a.startswith("resume=") for a in sys.argv[1:]):
         sys.argv[1:] = [_resume_override(a) for a in sys.argv[1:]]
+    _refuse_one_run_dir_for_a_sweep(sys.argv[1:])
     try:
         _main()
     except KeyboardInterrupt:  # the loop has checkpointed and said where; no traceback for a Ctrl-C
