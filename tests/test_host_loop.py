@@ -122,6 +122,9 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     assert int(rows[-1]["updates"]) >= 2 * 400 - 2 * 16  # utd 2 from the first stored batch (8 transitions)
     assert int(rows[-1]["compiled_programs"]) == 3 + 1  # reported: one per size, and the store-only step
+    for r in rows:  # updates x batch / stored transitions at the row: utd x the batch size in use
+        assert float(r["replay_ratio"]) == 2.0 * int(r["batch_size"])
+    assert int(rows[-1]["batch_size"]) == 32  # grown: ~800 updates, 300 of growth
     warm = np.array(Scripted.applied[:200])  # the training env's first 200 actions (eval runs later)
     assert np.all((warm >= [0, -2]) & (warm <= [1, 3]))
     for j, (lo, hi) in enumerate(((0.0, 1.0), (-2.0, 3.0))):  # uniform over the box: each quarter ~ 1/4

@@ -212,6 +212,13 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
     from tqc_jax.run import rounding_notes
 
     assert rounding_notes({"total_env_steps": 1024, "eval_every": 512, "checkpoint_every": 1024}, 32) == []
+    assert rounding_notes({"total_env_steps": 32, "eval_every": 32, "checkpoint_every": 32, "updates_per_step": 2.5,
+                           "unroll_length": 1}, 32) == [
+        "note: updates_per_step 2.5 x unroll_length 1 = 2.5 updates an iteration -> 3 (updates per vector step 3)"]
+    from tqc_jax.train import TrainConfig
+
+    for per_step, unroll, expected in ((2.5, 1, 3), (0.5, 3, 2), (3.5, 1, 4), (0.25, 8, 2), (1 / 3, 3, 1)):
+        assert TrainConfig(updates_per_step=per_step, unroll_length=unroll).updates_per_iteration == expected
     notes = rounding_notes({"total_env_steps": 5_000_000, "eval_every": 1000, "checkpoint_every": 100}, 512)
     assert notes == ["note: whole iterations of num_envs x unroll_length = 512 env steps: total_env_steps "
                      "5,000,000 -> 5,000,192, eval_every 1,000 -> 512, checkpoint_every 100 -> 512"]
@@ -868,6 +875,8 @@ def test_an_interrupt_checkpoints_the_state_reached_and_the_run_resumes_from_it(
                            capture_output=True, text=True, timeout=600, cwd=REPO)
     assert again.returncode == 0, again.stderr[-3000:]
     assert checkpoint.latest(run_dir / "checkpoints")[0] >= int(more)
+    wall = [float(r["wall_s"]) for r in csv.DictReader((run_dir / "metrics.csv").open())]
+    assert len(wall) > len(rows) and wall == sorted(wall)  # the resumed rows' clock goes on from the last row's
 
 
 def test_the_default_run_dir_names_env_algo_and_seed(tmp_path, monkeypatch):
@@ -1285,3 +1294,33 @@ def test_the_progress_bar_clears_what_a_longer_line_left_and_says_when_no_evalua
     first, second = capsys.readouterr().out.split("\r")[1:]
     assert "eval return -  ETA" in first and first.endswith("\x1b[K")  # none yet; the rest of the line cleared
     assert "eval return -123.4" in second and "ETA 0 s\x1b[K\n" in second and "-0" not in second
+
+
+class OnePerStepPendulum(Pendulum):
+    """Pendulum paying 1 a step: every 10-step episode returns 10."""
+
+    def step(self, state, action):
+        return super().step(state, action).replace(reward=jnp.ones(()))
+
+
+def test_a_rows_episodes_are_all_those_ended_since_the_last_row_and_warm_up_rows_have_no_losses(tmp_path,
+                                                                                               monkeypatch):
+    """8 envs x 4 steps an iteration, 10-step episodes, a row every 256 env steps (32 steps of each env): by hand,
+    each env ends 3 episodes in each row's span (steps 10, 20, 30; then 40, 50, 60; ...), returning 10 each. The
+    last iteration of a span holds an end in few rows only, so it alone would leave most rows blank. Before
+    learning_starts=512 no update is kept: the losses are blank, not 0.0."""
+    monkeypatch.setitem(envs._REGISTRY, "onepersteppendulum", lambda backend=None, **kw: OnePerStepPendulum())
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "e", "env.episode_length=10", "eval_every=256",
+                                          "checkpoint_every=1024", "learning_starts=512", "warmup_steps=512"),
+                                 resolve=True)
+    cfg["env"]["name"] = "onepersteppendulum"
+    run(cfg)
+    rows = list(csv.DictReader((tmp_path / "e" / "metrics.csv").open()))
+    steps_per_env = [int(r["env_steps"]) // 8 for r in rows]
+    ended = [8 * (b // 10 - a // 10) for a, b in zip([0] + steps_per_env, steps_per_env)]
+    assert [int(float(r["episodes_finished"])) for r in rows] == ended and all(e > 0 for e in ended)
+    assert all(float(r["episode_return"]) == 10.0 for r in rows)
+    learning = [float(r["learning"]) > 0 for r in rows]
+    assert learning == [int(r["env_steps"]) >= 512 for r in rows]  # counted after the iteration's own env steps
+    for r, on in zip(rows, learning):
+        assert (r["critic_loss"] != "") == on and (r["alpha"] != "") == on, r

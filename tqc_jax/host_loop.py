@@ -704,7 +704,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
-                             save_on_interrupt, save_state)
+                             last_wall_s, save_on_interrupt, save_state)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -743,10 +743,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
           f"{seeds[-1]})" if lanes > 1 else "") + f", utd {hc.utd} ({hc.updates_per_call} updates per call"
           + (f", one call per {hc.train_freq} vector steps" if hc.train_freq > 1 else "")
           + (f"; scan mode: {hc.host_scan_steps} vector steps per call" if hc.host_scan_steps else "") + "), "
-          f"batch sizes {list(hc.batch_sizes)}"
+          f"batch sizes {list(hc.batch_sizes)}, replay ratio (updates x batch / new transitions) "
+          + " to ".join(f"{hc.utd * b:.2f}" for b in sorted({hc.batch_sizes[0], hc.batch_sizes[-1]}))
           + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
-    t0, last_eval, metrics = time.time(), float("nan"), {}
+    t0, last_eval, metrics = time.time() - last_wall_s(csv_path), float("nan"), {}  # resumed: from the last row's
     recent: list[list[float]] = [[] for _ in range(lanes)]
     if episodes_path.exists():  # a resumed run: the last-10 means continue from the file
         import csv
@@ -874,6 +875,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             row = _scalars(metrics)
         row = {**row, "env_steps": env_steps, "updates": updates,
                "episodes": int(lane_episodes.sum()), "batch_size": hc.batch_size_at(updates),
+               "replay_ratio": hc.utd * hc.batch_size_at(updates),  # updates x batch / stored transitions, now
                "compiled_programs": compiled_programs(), "wall_s": time.time() - t0}
         span = max(time.perf_counter() - t_row, 1e-9)
         row.update({f"{name[2:]}_share": value / span for name, value in phase.items()})

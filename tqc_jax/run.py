@@ -401,7 +401,7 @@ def run(cfg: Any) -> Path:
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
     for line in rounding_notes(cfg, per_iteration):
         print(line, flush=True)
-    t0 = time.time()
+    t0 = time.time() - last_wall_s(csv_path)  # a resumed run's wall_s goes on from its last row's
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
     interrupt = DeferredInterrupt().install()
@@ -416,10 +416,12 @@ def run(cfg: Any) -> Path:
                 state, nonfinite_at = trainer.collect(state)
                 watch.add(nonfinite_at)
             start_iteration += refill_iterations
+        ended_n = ended_sum = 0  # episodes ended since the last row, and their returns' sum (device scalars)
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
             state, metrics = trainer.iteration(state)
             watch.add(metrics.pop("nonfinite_at"))
+            ended_n, ended_sum = ended_n + metrics.pop("episodes_finished"), ended_sum + metrics.pop("episode_return_sum")
             done_it = it + 1
             if progress is not None and progress.due():  # one small device sync a second at most
                 progress.show(int(state.env_steps), log.last_eval)
@@ -427,6 +429,14 @@ def run(cfg: Any) -> Path:
                 step = int(state.env_steps)
                 row = {**_scalars(metrics), "env_steps": step, "replay_ratio": train_cfg.replay_ratio,
                        "wall_s": time.time() - t0}
+                # the row's episodes: all those ended since the last row (not the last iteration's alone, where
+                # lockstep episodes, pendulum's or a pool reset's, seldom end); their mean return, else blank
+                n_ended = int(ended_n)
+                row.update(episodes_finished=n_ended,
+                           episode_return=float(ended_sum) / n_ended if n_ended else float("nan"))
+                ended_n = ended_sum = 0
+                if not row.get("learning"):  # before learning_starts the updates are dropped: no losses (blank,
+                    row = {k: v for k, v in row.items() if k in _ITERATION_KEYS}  # as the host loop's), not 0.0
                 watch.check()  # before the losses: a bad reward or observation is the cause a NaN loss follows from
                 _check_finite(step, row, state.env_state.obs)
                 evaluation = None
@@ -467,6 +477,10 @@ def _new_run_dir(cfg: dict) -> Path:
         except FileExistsError:
             continue
 
+
+# a metrics row's keys that are not the update's (losses, α, Q): before learning_starts a row has only these
+_ITERATION_KEYS = ("env_steps", "learning", "episodes_finished", "episode_return", "buffer_size", "replay_ratio",
+                   "wall_s")
 
 # the run's own keys (the loops' settings are checked by TrainConfig / HostConfig, the algorithm's by its config)
 _RUN_INTS = (("eval_every", 1), ("checkpoint_every", 1))
@@ -534,8 +548,15 @@ def rounding_notes(cfg: dict, per_iteration: int) -> list[str]:
         value = int(cfg.get(key, default))
         if value % per_iteration:
             changed.append(f"{key} {value:,} -> {max(value // per_iteration, 1) * per_iteration:,}")
-    return [f"note: whole iterations of num_envs x unroll_length = {per_iteration:,} env steps: "
-            + ", ".join(changed)] if changed else []
+    notes = [f"note: whole iterations of num_envs x unroll_length = {per_iteration:,} env steps: "
+             + ", ".join(changed)] if changed else []
+    per_step, unroll = float(cfg.get("updates_per_step", 1.0)), int(cfg.get("unroll_length", 1))
+    asked = per_step * unroll
+    if abs(asked - round(asked)) > 1e-9:  # the iteration's updates are a whole number (TrainConfig's rounding)
+        kept = int(math.floor(asked + 0.5 + 1e-9))
+        notes.append(f"note: updates_per_step {per_step:g} x unroll_length {unroll} = {asked:g} updates an "
+                     f"iteration -> {kept} (updates per vector step {kept / unroll:g})")
+    return notes
 
 
 class _MetricsLog:
@@ -887,6 +908,20 @@ def _tensorboard(path: Path, resumed_at: int | None = None):
     except ImportError:
         return None
     return SummaryWriter(str(path), purge_step=None if resumed_at is None else int(resumed_at) + 1)
+
+
+def last_wall_s(path: Path) -> float:
+    """The `wall_s` of a metrics CSV's last row (0 without one): where a resumed run's clock goes on from, so the
+    column (and the learning curve's wall-clock panel) never runs backwards; the time the run was stopped for
+    does not count."""
+    if not path.exists():
+        return 0.0
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        return float(rows[-1]["wall_s"]) if rows else 0.0
+    except (KeyError, TypeError, ValueError):  # an older file's rows without the column
+        return 0.0
 
 
 def drop_rows_after(path: Path, keep: Callable[[dict], bool]) -> int:

@@ -89,7 +89,8 @@ class TrainConfig:
 
     @property
     def updates_per_iteration(self) -> int:
-        return int(round(self.updates_per_step * self.unroll_length))
+        """updates_per_step × unroll_length, rounded half up (2.5 → 3; Python's `round` would give 2)."""
+        return int(math.floor(self.updates_per_step * self.unroll_length + 0.5 + 1e-9))
 
     @property
     def replay_ratio(self) -> float:
@@ -315,6 +316,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             learning=learning,
             episodes_finished=episodes,
             episode_return=jnp.where(episodes > 0, jnp.sum(return_sum) / jnp.maximum(episodes, 1), jnp.nan),
+            episode_return_sum=jnp.sum(return_sum),  # for a caller's mean over several iterations (`tqc_jax.run`)
             buffer_size=state.buffer.size,
             nonfinite_at=nonfinite_at,  # (reward, observation); `tqc_jax.run` pops it out of the metrics rows
         )
