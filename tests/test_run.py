@@ -188,6 +188,12 @@ def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
     with pytest.raises(ValueError, match=r"run_dir=.* already holds a run .*resume="):
         run(tiny_cfg(run_dir, "total_env_steps=256"))
     assert (run_dir / "metrics.csv").read_text() == before  # nothing appended, nothing overwritten
+    files = sorted(p.relative_to(run_dir) for p in run_dir.rglob("*"))
+    from tqc_jax.run import resume_config
+
+    assert run(resume_config(run_dir, [])) == run_dir  # a finished run: said, and nothing compiled or written
+    assert sorted(p.relative_to(run_dir) for p in run_dir.rglob("*")) == files
+    assert (run_dir / "metrics.csv").read_text() == before
 
 
 def test_algo_sac_trains_through_the_config(tmp_path):

@@ -364,6 +364,11 @@ def run(cfg: Any) -> Path:
         raise
     try:
         found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
+        if resume and found[0] >= train_cfg.total_env_steps:  # nothing left to train: nothing compiled or written
+            print(f"resume={resume}: the run is complete (its checkpoint is at env step {found[0]:,}, total_env_steps="
+                  f"{train_cfg.total_env_steps:,}); pass a larger total_env_steps to train on", flush=True)
+            close_envs(trainer, env)
+            return run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             _write_config(run_dir / "config.yaml", cfg)
@@ -717,7 +722,9 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
         ax.set_xlabel(label)
         ax.set_ylabel("eval return")
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{cfg['algo']['name']} on {cfg['env']['name']}, seed {cfg.get('seed', 0)}")
+    seed, lanes = int(cfg.get("seed", 0)), int(cfg.get("num_seeds", 1))
+    seeds = f"seed {seed}" if lanes == 1 else f"seeds {seed}..{seed + lanes - 1} (mean over the lanes)"
+    fig.suptitle(f"{cfg['algo']['name']} on {cfg['env']['name']}, {seeds}")
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
