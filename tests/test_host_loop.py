@@ -152,7 +152,9 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     monkeypatch.setattr(gym_envs.GymVectorEnv, "close", close_spy)
     action = np.asarray(load_policy(run_dir)(np.zeros((3, 3), np.float32)))
     assert action.shape == (3, 2) and np.all(np.abs(action) <= 1)
-    assert made == [dict(num_envs=1, closed=True)]
+    assert made == []  # the run's policy files: no env at all
+    np.testing.assert_array_equal(np.asarray(load_policy(run_dir, step=400)(np.zeros((3, 3), np.float32))), action)
+    assert made == [dict(num_envs=1, closed=True)]  # from the checkpoint: one env for the sizes, closed
     result = evaluate(run_dir, episodes=2)
     assert result["checkpoint_step"] == 400 and result["eval_length_mean"] in (3.0, 5.0, 4.0)
     assert made[1:] == [dict(num_envs=2, closed=True)]  # episodes=2 eval envs, not the run's 2 training ones
@@ -557,7 +559,9 @@ def test_loading_an_async_run_steps_its_evaluation_in_this_process(lanes_run, tm
     OmegaConf.save(cfg, run_dir / "config.yaml")
     made, real = [], gym_envs.make_gym
     monkeypatch.setattr(gym_envs, "make_gym", lambda *a, **k: made.append((a[1], k["vectorization"])) or real(*a, **k))
-    load_policy(run_dir, lane=np.int64(1))  # a sweep's NumPy integer picks the lane too
+    load_policy(run_dir, lane=np.int64(1))  # a sweep's NumPy integer picks the lane; the policy files: no env
+    assert made == []
+    load_policy(run_dir, lane=1, step=600)  # from the checkpoint: one env for the sizes, made in this process
     many = usable_cpus() + 1
     result = evaluate(run_dir, episodes=many, lane=1)
     assert made == [(1, "sync"), (many, "sync")]

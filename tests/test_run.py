@@ -1330,3 +1330,37 @@ def test_a_rows_episodes_are_all_those_ended_since_the_last_row_and_warm_up_rows
     assert learning == [int(r["env_steps"]) >= 512 for r in rows]  # counted after the iteration's own env steps
     for r, on in zip(rows, learning):
         assert (r["critic_loss"] != "") == on and (r["alpha"] != "") == on, r
+
+
+def test_the_final_policy_is_saved_apart_and_loads_without_an_env_or_a_checkpoint(tmp_path, monkeypatch):
+    """RUN/policy/step_N (the newest checkpoint's actor and normaliser, the older ones removed) and policy.json:
+    load_policy reads them without building an env, and acts as the policy restored from the whole checkpoint
+    does; step=N, or a run without the files (from before them), loads from the checkpoint as before."""
+    import json
+    import shutil
+
+    from tqc_jax.run import close_envs, load_run
+
+    run_dir = run(tiny_cfg(tmp_path / "p", "total_env_steps=384", "eval_every=384", "checkpoint_every=128",
+                           "normalize_obs=true"))
+    assert [p.name for p in (run_dir / "policy").iterdir()] == ["step_384"]
+    info = json.loads((run_dir / "policy.json").read_text())
+    assert (info["obs_size"], info["action_size"], info["num_seeds"], info["normalize_obs"]) == (3, 1, 1, True)
+    obs = np.asarray(jax.random.normal(jax.random.key(1), (6, 3)))
+    _, trainer, at, loaded = load_run(run_dir, 1)
+    close_envs(trainer)
+    reference = np.asarray(trainer.policy(loaded.agent.actor_params, loaded.obs_stats, obs))
+    assert at == 384 and np.std(np.asarray(loaded.obs_stats.mean)) > 0  # a normaliser that matters
+    real_make = envs.make
+    monkeypatch.setattr(envs, "make", lambda *a, **k: pytest.fail("load_policy built an env"))
+    np.testing.assert_array_equal(np.asarray(load_policy(run_dir)(obs)), reference)
+    with pytest.raises(ValueError, match="lane=1 is invalid: only host-loop runs with num_seeds > 1 have lanes"):
+        load_policy(run_dir, lane=1)
+    monkeypatch.setattr(envs, "make", real_make)
+    older = np.asarray(load_policy(run_dir, step=128)(obs))  # a checkpoint's, as before
+    assert not np.allclose(older, reference)
+    copy = tmp_path / "old"
+    shutil.copytree(run_dir, copy)
+    shutil.rmtree(copy / "policy")
+    (copy / "policy.json").unlink()  # a run from before the policy files
+    np.testing.assert_array_equal(np.asarray(load_policy(copy)(obs)), reference)

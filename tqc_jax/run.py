@@ -1,8 +1,10 @@
 """`python -m tqc_jax.run env=ant algo=tqc num_envs=4096 seed=3`: train on device, write a run directory.
 
 The run directory holds config.yaml (resolved), metrics.csv, TensorBoard events (tb/), orbax
-checkpoints of the whole training state (checkpoints/step_N) and the final policy
-(`tqc_jax.load_policy(run_dir)`). `resume=RUN_DIR` continues the newest checkpoint of a run.
+checkpoints of the whole training state (checkpoints/step_N) and the policy of the newest one, the final
+policy once the run ends (policy/step_N and policy.json: the actor's parameters and the normaliser, which
+`tqc_jax.load_policy(run_dir)` reads without an env or a checkpoint). `resume=RUN_DIR` continues the newest
+checkpoint of a run.
 """
 
 from __future__ import annotations
@@ -11,9 +13,12 @@ import csv
 import dataclasses
 import functools
 import itertools
+import json
 import logging
 import math
+import numbers
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import Future
@@ -32,14 +37,32 @@ from tqc_jax.host_loop import HostConfig, make_host_trainer
 from tqc_jax.config import SACConfig, TQCConfig
 from tqc_jax.sac import make_sac
 from tqc_jax.tqc import make_tqc
-from tqc_jax.train import (BackgroundEvaluator, TrainConfig, auto_eval_shards, compile_concurrently, make_trainer,
-                           ready)
+from tqc_jax.train import (BackgroundEvaluator, RunningStats, TrainConfig, auto_eval_shards, compile_concurrently,
+                           make_trainer, ready)
 
 _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_actor"}
 
 
 class NonFiniteError(RuntimeError):
     """Training produced a NaN or inf; the message names the step and the quantity."""
+
+
+def algorithm(cfg: dict) -> tuple[Any, Callable]:
+    """(the algorithm's validated config, its `make_agent(config, obs_size, action_size)`) from `cfg['algo']`."""
+    algo = dict(cfg["algo"])
+    name = algo.pop("name")
+    configs = {"tqc": (TQCConfig, make_tqc), "sac": (SACConfig, make_sac)}
+    if name not in configs:
+        raise ValueError(f"algo.name={name!r} is invalid: must be one of {sorted(configs)}")
+    config_cls, make_agent = configs[name]
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = set(algo) - fields - (_TQC_ONLY if name == "sac" else set())
+    if unknown:
+        raise ValueError(f"algo has unknown keys {sorted(unknown)} for {name}; allowed: {sorted(fields)}")
+    try:
+        return config_cls(**{k: v for k, v in algo.items() if k in fields}), make_agent
+    except ValueError as err:  # the dataclass names its field; on the command line it is algo.<field>
+        raise ValueError(f"algo.{err}") from None
 
 
 def build(cfg: Any, train_env: bool = True):
@@ -52,20 +75,7 @@ def build(cfg: Any, train_env: bool = True):
     eval_envs = cfg.get("eval_envs", 16)
     if isinstance(eval_envs, bool) or not isinstance(eval_envs, int) or eval_envs < 1:
         raise ValueError(f"eval_envs={eval_envs!r} is invalid: must be an integer >= 1 (episodes per evaluation)")
-    algo = dict(cfg["algo"])
-    name = algo.pop("name")
-    configs = {"tqc": (TQCConfig, make_tqc), "sac": (SACConfig, make_sac)}
-    if name not in configs:
-        raise ValueError(f"algo.name={name!r} is invalid: must be one of {sorted(configs)}")
-    config_cls, make_agent = configs[name]
-    fields = {f.name for f in dataclasses.fields(config_cls)}
-    unknown = set(algo) - fields - (_TQC_ONLY if name == "sac" else set())
-    if unknown:
-        raise ValueError(f"algo has unknown keys {sorted(unknown)} for {name}; allowed: {sorted(fields)}")
-    try:
-        algo_cfg = config_cls(**{k: v for k, v in algo.items() if k in fields})
-    except ValueError as err:  # the dataclass names its field; on the command line it is algo.<field>
-        raise ValueError(f"algo.{err}") from None
+    algo_cfg, make_agent = algorithm(cfg)
     env_cfg = cfg["env"]
     if gym_envs.is_gym(env_cfg["name"]):
         return _build_host(cfg, algo_cfg, make_agent, train_env)
@@ -372,6 +382,8 @@ def run(cfg: Any) -> Path:
         run_dir.mkdir(parents=True, exist_ok=True)
         if not resume:
             _write_config(run_dir / "config.yaml", cfg)
+        if not (run_dir / POLICY_INFO).exists():  # a run from before the policy files gets them from its resume on
+            _write_policy_info(run_dir, cfg, env.observation_size, env.action_size)
         key = initial_key(train_cfg)
         if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
             trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
@@ -808,8 +820,66 @@ def _learned_state_finite(state: Any) -> bool:
 
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
-    """A checkpoint of the whole training state; without the replay buffer if checkpoint_buffer=false."""
-    return checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
+    """A checkpoint of the whole training state; without the replay buffer if checkpoint_buffer=false. In a run
+    directory (one with policy.json) the policy of it is saved too (`save_policy`)."""
+    path = checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
+    if (directory.parent / POLICY_INFO).exists():
+        save_policy(directory.parent, step, state)
+    return path
+
+
+POLICY_INFO = "policy.json"
+
+
+def _write_policy_info(run_dir: Path, cfg: dict, obs_size: int, action_size: int) -> None:
+    """What the saved policy needs besides its arrays: the sizes, the lanes, whether observations are normalised."""
+    info = dict(obs_size=int(obs_size), action_size=int(action_size), num_seeds=int(cfg.get("num_seeds", 1)),
+                normalize_obs=bool(cfg.get("normalize_obs", False)), env=cfg["env"]["name"], algo=cfg["algo"]["name"])
+    tmp = run_dir / (POLICY_INFO + ".tmp")
+    tmp.write_text(json.dumps(info, indent=2))
+    os.replace(tmp, run_dir / POLICY_INFO)
+
+
+def save_policy(run_dir: Path, step: int, state: Any) -> Path:
+    """RUN/policy/step_N: the actor's parameters and the observation normaliser of `state` (every lane's), the
+    run's final policy once the run ends: what `load_policy` reads without building an env or reading a
+    checkpoint's buffer. The older one goes once the new one is complete."""
+    path = checkpoint.save(run_dir / "policy", step, (state.agent.actor_params, state.obs_stats))
+    for at, old in checkpoint.steps(run_dir / "policy"):
+        if at != int(step):
+            shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def _saved_policy(run_dir: Path, lane: Any):
+    """`load_policy`'s function from RUN/policy (no env built), or None where the run has none as new as its newest
+    checkpoint (a run from before the policy files, a copy without them)."""
+    found = checkpoint.latest(run_dir / "policy")
+    newest = checkpoint.latest(run_dir / "checkpoints")
+    if not (run_dir / POLICY_INFO).exists() or found is None or (newest is not None and newest[0] > found[0]):
+        return None
+    from omegaconf import OmegaConf
+
+    info = json.loads((run_dir / POLICY_INFO).read_text())
+    cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    n = info["num_seeds"]
+    if n == 1 and lane != 0:
+        raise ValueError(f"lane={lane!r} is invalid: this run has one seed (lane 0)"
+                         if gym_envs.is_gym(cfg["env"]["name"]) else
+                         f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
+    if n > 1 and (isinstance(lane, bool) or not isinstance(lane, numbers.Integral) or not 0 <= lane < n):
+        seed = int(cfg.get("seed", 0))
+        raise ValueError(f"lane={lane!r} is invalid: this run's lanes are 0..{n - 1} (seeds {seed}..{seed + n - 1})")
+    algo_cfg, make_agent = algorithm(cfg)
+    agent = make_agent(algo_cfg, info["obs_size"], info["action_size"])
+    template = (agent.init(jax.random.key(0)).actor_params, RunningStats.create(info["obs_size"]))
+    if n > 1:
+        template = jax.tree.map(lambda x: jnp.stack([x] * n), template)
+    actor_params, stats = checkpoint.restore(found[1], template)
+    if n > 1:
+        actor_params, stats = jax.tree.map(lambda x: x[int(lane)], (actor_params, stats))
+    normalize = stats.normalize if info["normalize_obs"] else (lambda x: x)
+    return lambda obs: agent.act(actor_params, normalize(obs), deterministic=True)
 
 
 def holds_buffer(path: Path, template: Any) -> bool:
@@ -1043,18 +1113,21 @@ def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
     `checkpoints/step_{step}`; of a host run with lanes (num_seeds > 1), the policy of lane `lane` (seed
     `seed + lane`). It takes one observation (obs_size,) or a batch (..., obs_size); another last axis is
     refused with the sizes. The replay buffer in the checkpoint is neither read nor allocated (`load_state`)."""
-    # the policy needs no env: a gymnasium run's one eval env gives the sizes, then closes
-    _, trainer, _, loaded = load_run(Path(run_dir), 1, lane, step)
-    close_envs(trainer)
-    actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
-    size = int(stats.mean.shape[-1])
+    act = _saved_policy(Path(run_dir), lane) if step is None else None  # the run's policy files: no env built
+    if act is None:  # from a checkpoint; a gymnasium run's one eval env gives the sizes, then closes
+        _, trainer, _, loaded = load_run(Path(run_dir), 1, lane, step)
+        close_envs(trainer)
+        actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
+        act = functools.partial(trainer.policy, actor_params, stats)
+    size = int(json.loads((Path(run_dir) / POLICY_INFO).read_text())["obs_size"]) \
+        if (Path(run_dir) / POLICY_INFO).exists() else int(stats.mean.shape[-1])
 
     def policy(obs):
         obs = jnp.asarray(obs)
         if obs.ndim == 0 or obs.shape[-1] != size:  # at trace time: the shapes are static
             raise ValueError(f"obs has shape {tuple(obs.shape)}: this run's policy takes ({size},) or (..., {size}) "
                              f"observations (run_dir={str(run_dir)!r})")
-        return trainer.policy(actor_params, stats, obs)
+        return act(obs)
 
     return jax.jit(policy)
 
