@@ -145,6 +145,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
            "eval_every=10000000", "checkpoint_every=10000000", *stop, *extra]
     if envs * len(seeds) > 1:
         cmd.append("env.vectorization=async")
+    algo_name = [a.split("=", 1)[1] for a in cmd if a.startswith("algo=")][-1]  # an --extra algo=... wins (Hydra)
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT)
     try:
@@ -165,7 +166,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
         mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
         mine = own_stop(mine, task)  # lanes train on until every lane stops: count each as its own run would
         setting = settings[i // (len(seeds) // len(settings))] if settings else None
-        results.append(dict(impl="tqc_jax tqc_plus", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
+        results.append(dict(impl=f"tqc_jax {algo_name}", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
                             setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))
     return results
 

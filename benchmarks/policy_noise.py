@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 from pathlib import Path
 
@@ -114,6 +115,16 @@ def summary(rows: list[dict], good: float = 300.0) -> list[tuple]:
     return out
 
 
+def write_rows(path: Path, rows: list[dict]) -> None:
+    """The rows so far, atomically (a whole file, never half of one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path)
@@ -136,13 +147,10 @@ def main() -> None:
                 print(f"step {row[0]} scale {row[1]:g}: mean {row[3]:.1f}, fell {row[5]:.0%}, >= {args.good:g} {row[6]:.0%}",
                       flush=True)
             rows += mine
+            if args.out:  # after every step: a replay stopped by its call's time limit keeps the steps it finished
+                write_rows(args.out, rows)
     except ValueError as e:
         raise SystemExit(str(e))
-    if args.out:
-        with open(args.out, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
     print(f"\n| step | noise scale | episodes | mean return | median | fell | >= {args.good:g} |\n"
           "|---|---|---|---|---|---|---|")
     for step, scale, n, mean, med, fell, good in summary(rows, args.good):

@@ -24,7 +24,7 @@ python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $B
 python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/pd16 --extra "$X;utd=16;algo.policy_delay=16" > $OUT/logs/pd16.log 2>&1 &
 wait
-echo "== ut"; grep -E "tqc_jax|ratio policy_delay" $OUT/logs/ut.log | tail -10
+echo "== ut"; grep -E "tqc_jax|ratio policy_delay" $OUT/logs/ut.log | grep -v skipped | tail -10
 for d in pd4 pd16; do echo "== $d"; python benchmarks/bipedal_walker.py report $OUT/$d 2>&1 | tail -12; done
 pack pd.tgz logs ut pd4 pd16
 echo "end $SECONDS"
