@@ -14,6 +14,7 @@ eval_device: null         # on-device trainer: cpu evaluates on the host's CPU i
 eval_shards: auto         # with eval_device=cpu: the eval envs in this many equal shards, one thread each (auto: up to half the cores, >= 8 envs a shard)
 checkpoint_every: 50000  # env steps; also at the end
 checkpoint_buffer: true  # false: checkpoints leave the replay buffer out (smaller; a resume then refills it)
+keep_checkpoints: null   # K: only the newest K checkpoints stay (one with a 1M humanoid buffer is ~2 GB); null: all
 resume_refill_steps: null  # a resume without the buffer collects this many env steps before updating (null: as many as the buffer held, at most buffer_capacity)
 progress: true
 compilation_cache: ~/.cache/tqc_jax/xla  # compiled programs kept across runs (seed sweeps, resumes); null: off

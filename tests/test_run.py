@@ -1364,3 +1364,13 @@ def test_the_final_policy_is_saved_apart_and_loads_without_an_env_or_a_checkpoin
     shutil.rmtree(copy / "policy")
     (copy / "policy.json").unlink()  # a run from before the policy files
     np.testing.assert_array_equal(np.asarray(load_policy(copy)(obs)), reference)
+
+
+def test_keep_checkpoints_keeps_the_newest_k(tmp_path):
+    run_dir = run(tiny_cfg(tmp_path / "k", "total_env_steps=512", "eval_every=512", "checkpoint_every=128",
+                           "keep_checkpoints=2"))
+    assert [at for at, _ in checkpoint.steps(run_dir / "checkpoints")] == [384, 512]
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["step_384", "step_512"]
+    with pytest.raises(ValueError, match=r"keep_checkpoints=0 is invalid: must be null \(keep every checkpoint\)"):
+        run(tiny_cfg(tmp_path / "k0", "keep_checkpoints=0"))
+    assert not (tmp_path / "k0").exists()

@@ -519,6 +519,10 @@ def check_run_settings(cfg: dict) -> None:
         if key in cfg and not isinstance(cfg[key], bool):
             raise ValueError(f"{key}={cfg[key]!r} is invalid: must be true or false")
     resume_refill_steps(cfg, 0, 0, 0)  # its value only (a refused resume must record none of its overrides)
+    keep = cfg.get("keep_checkpoints")
+    if keep is not None and (isinstance(keep, bool) or not isinstance(keep, int) or keep < 1):
+        raise ValueError(f"keep_checkpoints={keep!r} is invalid: must be null (keep every checkpoint) or an integer "
+                         ">= 1 (the newest K stay)")
     cache = cfg.get("compilation_cache")
     if cache is not None and not isinstance(cache, str):
         raise ValueError(f"compilation_cache={cache!r} is invalid: must be a directory path or null (off)")
@@ -821,10 +825,15 @@ def _learned_state_finite(state: Any) -> bool:
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
     """A checkpoint of the whole training state; without the replay buffer if checkpoint_buffer=false. In a run
-    directory (one with policy.json) the policy of it is saved too (`save_policy`)."""
+    directory (one with policy.json) the policy of it is saved too (`save_policy`); with keep_checkpoints=K only
+    the newest K checkpoints stay."""
     path = checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
     if (directory.parent / POLICY_INFO).exists():
         save_policy(directory.parent, step, state)
+    keep = cfg.get("keep_checkpoints")
+    if keep:  # once the new one is complete: the older ones past the newest `keep` go
+        for _, old in checkpoint.steps(directory)[:-keep]:
+            shutil.rmtree(old, ignore_errors=True)
     return path
 
 
