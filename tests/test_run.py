@@ -715,11 +715,16 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)
     expected = np.asarray(trainer.policy(full.agent.actor_params, full.obs_stats, obs))
 
-    def refuse(*args, **kwargs):
-        raise AssertionError("load_policy must not restore the whole state")
+    real_restore = checkpoint.restore
+
+    def refuse(path, template):  # the policy files (RUN/policy) are read whole; a training checkpoint never is
+        if "checkpoints" in Path(path).parts:
+            raise AssertionError("load_policy must not restore the whole state")
+        return real_restore(path, template)
 
     monkeypatch.setattr(checkpoint, "restore", refuse)
     np.testing.assert_array_equal(np.asarray(load_policy(with_buffer)(obs)), expected)
+    np.testing.assert_array_equal(np.asarray(load_policy(with_buffer, step=512)(obs)), expected)  # the checkpoint's
 
 
 class _FakeAccelerator:

@@ -860,9 +860,9 @@ def save_policy(run_dir: Path, step: int, state: Any) -> Path:
     return path
 
 
-def _saved_policy(run_dir: Path, lane: Any):
-    """`load_policy`'s function from RUN/policy (no env built), or None where the run has none as new as its newest
-    checkpoint (a run from before the policy files, a copy without them)."""
+def _saved_policy(run_dir: Path, lane: Any) -> tuple[Callable, int] | None:
+    """(`load_policy`'s function, the observation size) from RUN/policy (no env built), or None where the run has
+    none as new as its newest checkpoint (a run from before the policy files, a copy without them)."""
     found = checkpoint.latest(run_dir / "policy")
     newest = checkpoint.latest(run_dir / "checkpoints")
     if not (run_dir / POLICY_INFO).exists() or found is None or (newest is not None and newest[0] > found[0]):
@@ -888,7 +888,7 @@ def _saved_policy(run_dir: Path, lane: Any):
     if n > 1:
         actor_params, stats = jax.tree.map(lambda x: x[int(lane)], (actor_params, stats))
     normalize = stats.normalize if info["normalize_obs"] else (lambda x: x)
-    return lambda obs: agent.act(actor_params, normalize(obs), deterministic=True)
+    return (lambda obs: agent.act(actor_params, normalize(obs), deterministic=True)), int(info["obs_size"])
 
 
 def holds_buffer(path: Path, template: Any) -> bool:
@@ -1118,18 +1118,18 @@ def load_run(run_dir: Path, eval_envs: int, lane: int = 0, step: int | None = No
 
 
 def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
-    """A jitted `obs -> action` (deterministic, in [-1, 1]) from a run's newest checkpoint, or from
-    `checkpoints/step_{step}`; of a host run with lanes (num_seeds > 1), the policy of lane `lane` (seed
-    `seed + lane`). It takes one observation (obs_size,) or a batch (..., obs_size); another last axis is
-    refused with the sizes. The replay buffer in the checkpoint is neither read nor allocated (`load_state`)."""
-    act = _saved_policy(Path(run_dir), lane) if step is None else None  # the run's policy files: no env built
-    if act is None:  # from a checkpoint; a gymnasium run's one eval env gives the sizes, then closes
+    """A jitted `obs -> action` (deterministic, in [-1, 1]): the run's final policy (RUN/policy, the newest
+    checkpoint's, read without an env), or that of `checkpoints/step_{step}`; of a host run with lanes
+    (num_seeds > 1), the policy of lane `lane` (seed `seed + lane`). It takes one observation (obs_size,) or a
+    batch (..., obs_size); another last axis is refused with the sizes. From a checkpoint, the replay buffer in it
+    is neither read nor allocated (`load_state`)."""
+    saved = _saved_policy(Path(run_dir), lane) if step is None else None  # the run's policy files: no env built
+    if saved is None:  # from a checkpoint; a gymnasium run's one eval env gives the sizes, then closes
         _, trainer, _, loaded = load_run(Path(run_dir), 1, lane, step)
         close_envs(trainer)
-        actor_params, stats = loaded.agent.actor_params, loaded.obs_stats
-        act = functools.partial(trainer.policy, actor_params, stats)
-    size = int(json.loads((Path(run_dir) / POLICY_INFO).read_text())["obs_size"]) \
-        if (Path(run_dir) / POLICY_INFO).exists() else int(stats.mean.shape[-1])
+        stats = loaded.obs_stats
+        saved = functools.partial(trainer.policy, loaded.agent.actor_params, stats), int(stats.mean.shape[-1])
+    act, size = saved
 
     def policy(obs):
         obs = jnp.asarray(obs)
