@@ -924,6 +924,26 @@ def test_a_sweep_with_one_run_dir_for_all_its_jobs_is_refused_before_any_runs():
         refuse(fine)
 
 
+def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monkeypatch):
+    """-m algo.n_dropped_per_critic=2,5 utd=range(1,3): each job's directory names its own values (seed is in the
+    name already; a list value like [16,16] is one value, not a sweep); no -m, no names."""
+    import time
+
+    from tqc_jax.run import _new_run_dir, _swept_keys, _swept_settings
+
+    argv = ["-m", "algo.n_dropped_per_critic=2,5", "seed=0,1", "utd=range(1,3)", "algo.critic_hidden=[16,16]",
+            "env=gym", "+env.g=choice(9.8,10)"]
+    swept = _swept_keys(argv)
+    assert swept == ["algo.n_dropped_per_critic", "utd", "env.g"] and _swept_keys(argv[1:]) == []
+    job = ["algo.n_dropped_per_critic=5", "seed=1", "utd=2", "algo.critic_hidden=[16,16]", "env=gym", "+env.g=10"]
+    assert _swept_settings(job, swept) == "algo.n_dropped_per_critic=5_utd=2_env.g=10"
+    assert _swept_settings(job, []) is None
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(time, "strftime", lambda fmt, *a: "20261220-120000")
+    cfg = {"env": {"name": "gym"}, "algo": {"name": "tqc"}, "seed": 1}
+    assert str(_new_run_dir(cfg, "a=[1, 2]/x")) == "runs/gym_tqc_s1_20261220-120000_a=-1--2--x"
+
+
 def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch):
     """A run that stops with an error after its first evaluation (here a fault in the 12th iteration; an eval at
     256 env steps, the 8th) still leaves its PNG, from the rows written; a plot that fails says so and the run's

@@ -18,6 +18,7 @@ import logging
 import math
 import numbers
 import os
+import re
 import shutil
 import sys
 import time
@@ -341,8 +342,9 @@ def _check_built_run(cfg: dict, trainer: Any, train_cfg: Any, env: Any, run_dir:
     return found
 
 
-def run(cfg: Any) -> Path:
-    """Train as `cfg` says; return the run directory.
+def run(cfg: Any, name: str | None = None) -> Path:
+    """Train as `cfg` says; return the run directory. `name`: added to a default run directory's name (a sweep's
+    swept settings, say), as `runs/<env>_<algo>_s<seed>_<date-time>_<name>`.
 
     Non-finite losses, rewards or observations are checked at every logging point (eval or checkpoint), before
     the checkpoint is written: the run stops with NonFiniteError and the last good checkpoint stays. A reward
@@ -354,7 +356,7 @@ def run(cfg: Any) -> Path:
     check_run_settings(cfg)
     use_compilation_cache(cfg.get("compilation_cache"))
     resume = cfg.get("resume")
-    run_dir = Path(resume or cfg.get("run_dir") or _new_run_dir(cfg))
+    run_dir = Path(resume or cfg.get("run_dir") or _new_run_dir(cfg, name))
     made = None if resume or cfg.get("run_dir") else run_dir  # this run's own new (empty) directory
     if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
         raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
@@ -481,10 +483,13 @@ def run(cfg: Any) -> Path:
     return run_dir
 
 
-def _new_run_dir(cfg: dict) -> Path:
-    """runs/<env>_<algo>_s<seed>_<date-time>, made here: two runs started in the same second (a launcher's jobs,
-    a sweep of fast runs) get their own directories (`_2`, `_3`, ...), never one shared."""
+def _new_run_dir(cfg: dict, name: str | None = None) -> Path:
+    """runs/<env>_<algo>_s<seed>_<date-time>[_<name>], made here: two runs started in the same second (a launcher's
+    jobs, a sweep of fast runs) get their own directories (`_2`, `_3`, ...), never one shared. Characters of
+    `name` other than letters, digits and `._=-` become `-`."""
     base = f"runs/{cfg['env']['name']}_{cfg['algo']['name']}_s{cfg.get('seed', 0)}_{time.strftime('%Y%m%d-%H%M%S')}"
+    if name:
+        base += "_" + re.sub(r"[^A-Za-z0-9._=-]", "-", name)[:120]
     for n in itertools.count(1):
         path = Path(base if n == 1 else f"{base}_{n}")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -1141,6 +1146,26 @@ def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
     return jax.jit(policy)
 
 
+def _swept_keys(argv: list[str]) -> list[str]:
+    """The keys a `-m` sweep gives several values (`key=a,b`, `key=range(...)`, `key=choice(...)`), seed aside (a
+    run directory names its seed already); none without -m."""
+    if not any(a in ("-m", "--multirun") for a in argv):
+        return []
+    keys = []
+    for a in argv:
+        key, _, value = a.lstrip("+~").partition("=")
+        if value and not a.startswith("-") and key not in ("seed", "run_dir") and (
+                ("," in value and not value.startswith("[")) or re.match(r"^(range|choice|glob)\(", value)):
+            keys.append(key)
+    return keys
+
+
+def _swept_settings(task_overrides: list[str], swept: list[str]) -> str | None:
+    """This job's values of the swept keys, `key=value` joined by `_`, for its run directory's name."""
+    values = dict(o.lstrip("+~").split("=", 1) for o in task_overrides if "=" in o)
+    return "_".join(f"{k}={values[k]}" for k in swept if k in values) or None
+
+
 def _refuse_one_run_dir_for_a_sweep(argv: list[str]) -> None:
     """`-m` with one plain `run_dir=X` for all its jobs: the second job would find the first's run there and stop
     after the first had trained. Refused before any job runs; a per-job directory is what works."""
@@ -1173,15 +1198,16 @@ def main() -> None:
     @hydra.main(config_path=str(Path(__file__).resolve().parents[1] / "configs"), config_name="config",
                 version_base=None)
     def _main(cfg) -> None:
-        if cfg.get("resume"):
-            from hydra.core.hydra_config import HydraConfig
+        from hydra.core.hydra_config import HydraConfig
 
+        if cfg.get("resume"):
             cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
-        run(cfg)
+        run(cfg, _swept_settings(HydraConfig.get().overrides.task, swept))
 
     if any(a.startswith("resume=") for a in sys.argv[1:]):
         sys.argv[1:] = [_resume_override(a) for a in sys.argv[1:]]
     _refuse_one_run_dir_for_a_sweep(sys.argv[1:])
+    swept = _swept_keys(sys.argv[1:])
     try:
         _main()
     except KeyboardInterrupt:  # the loop has checkpointed and said where; no traceback for a Ctrl-C
