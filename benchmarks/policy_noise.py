@@ -19,8 +19,6 @@ their mean and median return, the share that fell (terminated with a last reward
 from __future__ import annotations
 
 import argparse
-import csv
-import os
 import sys
 from pathlib import Path
 
@@ -115,16 +113,6 @@ def summary(rows: list[dict], good: float = 300.0) -> list[tuple]:
     return out
 
 
-def write_rows(path: Path, rows: list[dict]) -> None:
-    """The rows so far, atomically (a whole file, never half of one)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path)
@@ -148,7 +136,9 @@ def main() -> None:
                       flush=True)
             rows += mine
             if args.out:  # after every step: a replay stopped by its call's time limit keeps the steps it finished
-                write_rows(args.out, rows)
+                from tqc_jax.run import write_csv_atomically
+
+                write_csv_atomically(args.out, list(rows[0]), rows)
     except ValueError as e:
         raise SystemExit(str(e))
     print(f"\n| step | noise scale | episodes | mean return | median | fell | >= {args.good:g} |\n"

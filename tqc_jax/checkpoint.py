@@ -10,6 +10,7 @@ half-written checkpoint in place of a good one.
 from __future__ import annotations
 
 import re
+import shutil
 import warnings
 from pathlib import Path
 from typing import Any, Callable
@@ -153,6 +154,12 @@ def steps(directory: str | Path) -> list[tuple[int, Path]]:
         return []
     return sorted((int(m.group(1)), p) for p in directory.iterdir()
                   if (m := _STEP_DIR.match(p.name)) and p.is_dir() and is_complete(p))
+
+
+def prune(directory: str | Path, keep: int) -> None:
+    """Remove all but the newest `keep` complete checkpoints in `directory`."""
+    for _, old in steps(directory)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def latest(directory: str | Path) -> tuple[int, Path] | None:

@@ -69,10 +69,10 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
 def _write_json(path: Path, result: dict) -> None:
     """Atomically (a whole file or the old one, never half of one); a directory that cannot be written to (a shared,
     read-only run) is said, and the result is still returned and printed."""
-    tmp = path.with_name(path.name + ".tmp")
+    from tqc_jax.run import write_text_atomically
+
     try:
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, path)
+        write_text_atomically(path, json.dumps(result, indent=2))
     except OSError as err:
         print(f"evaluate: could not write {path} ({type(err).__name__}: {err}); the result is printed only",
               flush=True)

@@ -16,14 +16,13 @@ import itertools
 import json
 import logging
 import math
-import numbers
 import os
 import re
-import shutil
 import sys
 import time
 from concurrent.futures import Future
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -368,13 +367,9 @@ def run(cfg: Any, name: str | None = None) -> Path:
         saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
         cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)  # the keys it leaves out are the run's
         check_resume_settings(saved, cfg)
+    trainer = env = None  # until built: nothing to close
     try:
         trainer, train_cfg, env = build(cfg)
-    except BaseException:
-        if made is not None and not any(made.iterdir()):
-            made.rmdir()
-        raise
-    try:
         found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
         if resume and found[0] >= train_cfg.total_env_steps:  # nothing left to train: nothing compiled or written
             print(f"resume={resume}: the run is complete (its checkpoint is at env step {found[0]:,}, total_env_steps="
@@ -435,12 +430,12 @@ def run(cfg: Any, name: str | None = None) -> Path:
                 state, nonfinite_at = trainer.collect(state)
                 watch.add(nonfinite_at)
             start_iteration += refill_iterations
-        ended_n = ended_sum = 0  # episodes ended since the last row, and their returns' sum (device scalars)
+        ended = []  # per iteration since the last row: (episodes ended, their returns' sum), device scalars
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
             state, metrics = trainer.iteration(state)
             watch.add(metrics.pop("nonfinite_at"))
-            ended_n, ended_sum = ended_n + metrics.pop("episodes_finished"), ended_sum + metrics.pop("episode_return_sum")
+            ended.append((metrics.pop("episodes_finished"), metrics.pop("episode_return_sum")))  # no op dispatched
             done_it = it + 1
             if progress is not None and progress.due():  # one small device sync a second at most
                 progress.show(int(state.env_steps), log.last_eval)
@@ -450,10 +445,10 @@ def run(cfg: Any, name: str | None = None) -> Path:
                        "wall_s": time.time() - t0}
                 # the row's episodes: all those ended since the last row (not the last iteration's alone, where
                 # lockstep episodes, pendulum's or a pool reset's, seldom end); their mean return, else blank
-                n_ended = int(ended_n)
-                row.update(episodes_finished=n_ended,
-                           episode_return=float(ended_sum) / n_ended if n_ended else float("nan"))
-                ended_n = ended_sum = 0
+                n_ended, return_sum = np.sum(np.asarray(jax.device_get(ended), np.float64).reshape(-1, 2), axis=0)
+                row.update(episodes_finished=int(n_ended),
+                           episode_return=return_sum / n_ended if n_ended else float("nan"))
+                ended = []
                 if not row.get("learning"):  # before learning_starts the updates are dropped: no losses (blank,
                     row = {k: v for k, v in row.items() if k in _ITERATION_KEYS}  # as the host loop's), not 0.0
                 watch.check()  # before the losses: a bad reward or observation is the cause a NaN loss follows from
@@ -835,10 +830,8 @@ def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
     path = checkpoint.save(directory, step, state if cfg.get("checkpoint_buffer", True) else state._replace(buffer=None))
     if (directory.parent / POLICY_INFO).exists():
         save_policy(directory.parent, step, state)
-    keep = cfg.get("keep_checkpoints")
-    if keep:  # once the new one is complete: the older ones past the newest `keep` go
-        for _, old in checkpoint.steps(directory)[:-keep]:
-            shutil.rmtree(old, ignore_errors=True)
+    if cfg.get("keep_checkpoints"):  # once the new one is complete: the older ones past the newest K go
+        checkpoint.prune(directory, cfg["keep_checkpoints"])
     return path
 
 
@@ -849,9 +842,7 @@ def _write_policy_info(run_dir: Path, cfg: dict, obs_size: int, action_size: int
     """What the saved policy needs besides its arrays: the sizes, the lanes, whether observations are normalised."""
     info = dict(obs_size=int(obs_size), action_size=int(action_size), num_seeds=int(cfg.get("num_seeds", 1)),
                 normalize_obs=bool(cfg.get("normalize_obs", False)), env=cfg["env"]["name"], algo=cfg["algo"]["name"])
-    tmp = run_dir / (POLICY_INFO + ".tmp")
-    tmp.write_text(json.dumps(info, indent=2))
-    os.replace(tmp, run_dir / POLICY_INFO)
+    write_text_atomically(run_dir / POLICY_INFO, json.dumps(info, indent=2))
 
 
 def save_policy(run_dir: Path, step: int, state: Any) -> Path:
@@ -859,9 +850,7 @@ def save_policy(run_dir: Path, step: int, state: Any) -> Path:
     run's final policy once the run ends: what `load_policy` reads without building an env or reading a
     checkpoint's buffer. The older one goes once the new one is complete."""
     path = checkpoint.save(run_dir / "policy", step, (state.agent.actor_params, state.obs_stats))
-    for at, old in checkpoint.steps(run_dir / "policy"):
-        if at != int(step):
-            shutil.rmtree(old, ignore_errors=True)
+    checkpoint.prune(run_dir / "policy", 1)  # steps only grow: the one just written is the newest
     return path
 
 
@@ -877,13 +866,8 @@ def _saved_policy(run_dir: Path, lane: Any) -> tuple[Callable, int] | None:
     info = json.loads((run_dir / POLICY_INFO).read_text())
     cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
     n = info["num_seeds"]
-    if n == 1 and lane != 0:
-        raise ValueError(f"lane={lane!r} is invalid: this run has one seed (lane 0)"
-                         if gym_envs.is_gym(cfg["env"]["name"]) else
-                         f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
-    if n > 1 and (isinstance(lane, bool) or not isinstance(lane, numbers.Integral) or not 0 <= lane < n):
-        seed = int(cfg.get("seed", 0))
-        raise ValueError(f"lane={lane!r} is invalid: this run's lanes are 0..{n - 1} (seeds {seed}..{seed + n - 1})")
+    lanes = SimpleNamespace(num_seeds=n, seed=int(cfg.get("seed", 0)))  # what `host_loop.check_lane` reads
+    _check_lane(lane, lanes if gym_envs.is_gym(cfg["env"]["name"]) else None)
     algo_cfg, make_agent = algorithm(cfg)
     agent = make_agent(algo_cfg, info["obs_size"], info["action_size"])
     template = (agent.init(jax.random.key(0)).actor_params, RunningStats.create(info["obs_size"]))
@@ -964,6 +948,23 @@ def _record_resume_config(run_dir: Path, cfg: dict, at: int, saved: dict | None)
           + (f"; the run's config before is {kept.name}" if saved is not None else ""), flush=True)
 
 
+def write_text_atomically(path: Path, text: str) -> None:
+    """`path` holds `text` whole or its old content, never half of either (a crash or a kill mid-write)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_csv_atomically(path: Path, fields: list[str], rows: list[dict]) -> None:
+    """`path` as a CSV of `rows` under `fields`, written whole or not at all (`write_text_atomically`'s way)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
 def _append_csv(path: Path, row: dict) -> None:
     """Append `row` under the file's header. A row with columns the header lacks (the first eval after
     checkpoint-only rows, a run resumed by a newer version) rewrites the file with the wider header,
@@ -977,12 +978,7 @@ def _append_csv(path: Path, row: dict) -> None:
         with path.open(newline="") as f:
             old_rows = list(csv.DictReader(f))
         fields = fields + missing
-        tmp = path.with_name(path.name + ".tmp")  # a crash mid-rewrite leaves the old file whole
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(old_rows)
-        os.replace(tmp, path)
+        write_csv_atomically(path, fields, old_rows)  # a crash mid-rewrite leaves the old file whole
     elif missing:
         fields = list(row)
         with path.open("w", newline="") as f:
@@ -1027,12 +1023,7 @@ def drop_rows_after(path: Path, keep: Callable[[dict], bool]) -> int:
         fields, rows = reader.fieldnames or [], list(reader)
     kept = [r for r in rows if keep(r)]
     if len(kept) < len(rows):
-        tmp = path.with_name(path.name + ".tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(kept)
-        os.replace(tmp, path)
+        write_csv_atomically(path, fields, kept)
     return len(rows) - len(kept)
 
 
@@ -1055,6 +1046,14 @@ class LoadedAgent(NamedTuple):
     obs_stats: Any
 
 
+def _check_lane(lane: Any, host: Any | None) -> None:
+    """A valid lane of a run: `host` its HostConfig (or what has its num_seeds and seed), None on device."""
+    if host is not None:
+        host_loop.check_lane(lane, host)
+    elif lane != 0:
+        raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
+
+
 def load_state(run_dir: Path, trainer: Any, train_cfg: Any, lane: int = 0,
                step: int | None = None) -> tuple[int, LoadedAgent]:
     """(step, agent and normaliser) of a run's newest checkpoint, or of `checkpoints/step_{step}` where `step`
@@ -1069,10 +1068,7 @@ def load_state(run_dir: Path, trainer: Any, train_cfg: Any, lane: int = 0,
         have = [at for at, _ in checkpoint.steps(run_dir / "checkpoints")]
         raise ValueError(f"step={step!r} is invalid: {run_dir / 'checkpoints'} has no complete checkpoint of that step; "
                          f"it has steps {have or 'none'}")
-    if isinstance(train_cfg, HostConfig):
-        host_loop.check_lane(lane, train_cfg)  # an invalid lane fails before the restore
-    elif lane != 0:
-        raise ValueError(f"lane={lane!r} is invalid: only host-loop runs with num_seeds > 1 have lanes")
+    _check_lane(lane, train_cfg if isinstance(train_cfg, HostConfig) else None)  # before the restore
     template = jax.eval_shape(trainer.init, initial_key(train_cfg))
     if not holds_buffer(found[1], template):
         template = template._replace(buffer=None)  # as `save_state` wrote it
@@ -1146,10 +1142,14 @@ def load_policy(run_dir: str | Path, lane: int = 0, step: int | None = None):
     return jax.jit(policy)
 
 
+def _is_sweep(argv: list[str]) -> bool:
+    return any(a in ("-m", "--multirun") for a in argv)
+
+
 def _swept_keys(argv: list[str]) -> list[str]:
     """The keys a `-m` sweep gives several values (`key=a,b`, `key=range(...)`, `key=choice(...)`), seed aside (a
     run directory names its seed already); none without -m."""
-    if not any(a in ("-m", "--multirun") for a in argv):
+    if not _is_sweep(argv):
         return []
     keys = []
     for a in argv:
@@ -1169,7 +1169,7 @@ def _swept_settings(task_overrides: list[str], swept: list[str]) -> str | None:
 def _refuse_one_run_dir_for_a_sweep(argv: list[str]) -> None:
     """`-m` with one plain `run_dir=X` for all its jobs: the second job would find the first's run there and stop
     after the first had trained. Refused before any job runs; a per-job directory is what works."""
-    if not any(a in ("-m", "--multirun") for a in argv):
+    if not _is_sweep(argv):
         return
     for a in argv:
         if a.startswith("run_dir="):
