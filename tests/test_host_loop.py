@@ -120,7 +120,10 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     assert all(n == 1 for n in trainer.compiled_programs().values())
     assert trainer.store_programs() == 1  # and the steps before the first batch: one program, no updates
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
-    assert int(rows[-1]["updates"]) >= 2 * 400 - 2 * 16  # utd 2 from the first stored batch (8 transitions)
+    # utd 2 from the first stored batch: the step that brings the stored transitions to 8 or 9 (2 envs, a reset
+    # step stores 1) and every later one credit 2 updates per stored transition, run 4 (utd x num_envs) a call
+    final = int(rows[-1]["env_steps"])
+    assert final in (400, 401) and 2 * (final - 8) - 4 < int(rows[-1]["updates"]) <= 2 * (final - 6)
     assert int(rows[-1]["compiled_programs"]) == 3 + 1  # reported: one per size, and the store-only step
     for r in rows:  # updates x batch / stored transitions at the row: utd x the batch size in use
         assert float(r["replay_ratio"]) == 2.0 * int(r["batch_size"])
@@ -156,7 +159,8 @@ def test_tqc_plus_batch_schedule_compiles_once_per_size_and_warmup_is_uniform(tm
     np.testing.assert_array_equal(np.asarray(load_policy(run_dir, step=400)(np.zeros((3, 3), np.float32))), action)
     assert made == [dict(num_envs=1, closed=True)]  # from the checkpoint: one env for the sizes, closed
     result = evaluate(run_dir, episodes=2)
-    assert result["checkpoint_step"] == 400 and result["eval_length_mean"] in (3.0, 5.0, 4.0)
+    # each eval env is a new Scripted: its first episode (id 0, even) terminates at t=3 with reward 1 a step
+    assert result["checkpoint_step"] == 400 and result["eval_length_mean"] == 3.0 == result["eval_return_mean"]
     assert made[1:] == [dict(num_envs=2, closed=True)]  # episodes=2 eval envs, not the run's 2 training ones
 
 
@@ -1382,22 +1386,24 @@ def test_scan_mode_runs_no_chunk_that_a_row_would_cut_short(tmp_path, monkeypatc
     vector steps and 100-step chunks made the loop 5x slower than step by step.)"""
     import tqc_jax.host_loop as host_loop
 
-    calls = {"scan": [], "step": 0}
+    calls = {"scan": [], "learn": [], "step": 0}
     real = host_loop.make_host_trainer
 
     def spy(*args, **kwargs):
         trainer = real(*args, **kwargs)
 
         def scan(carry, action, batch_size, callback):
-            active = []  # each step's active flag, as the host part hands it to the program
+            active, learn = [], []  # each step's active and learn flags, as the host part hands them over
 
             def host_part(a):
                 rows, flags = callback(a)
                 active.append(int(flags[0]))
+                learn.append(int(flags[1]))
                 return rows, flags
 
             out = trainer.scan(carry, action, batch_size, host_part)
             calls["scan"].append(active)
+            calls["learn"].append(learn)
             return out
 
         def step(*a, **k):
@@ -1411,7 +1417,10 @@ def test_scan_mode_runs_no_chunk_that_a_row_would_cut_short(tmp_path, monkeypatc
     run(_cfg(tmp_path, "fit", "total_env_steps=300", "warmup_steps=40", "learning_starts=40", "eval_every=100",
              "checkpoint_every=1000", "host_scan_steps=7"))
     assert len(calls["scan"]) >= 18 and all(c == [1] * 7 for c in calls["scan"])  # no chunk has a no-op step
-    assert calls["step"] >= 3  # the steps before each row that a chunk would have overrun
+    # no chunk before learning starts at env step 40 (20+ vector steps, the store-only program): each chunk
+    # keeps some updates (utd 1 at 2 envs: an update call every vector step or two once learning)
+    assert all(sum(c) >= 3 for c in calls["learn"])
+    assert calls["step"] >= 20 + 3  # those steps, and the steps before each row that a chunk would have overrun
     rows = list(csv.DictReader((tmp_path / "fit" / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [100, 200, 300]
 

@@ -1007,15 +1007,18 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             return noop_rows, noop_flags
 
     def chunk_fits() -> bool:
-        """Whether a whole chunk runs before the next metrics row, checkpoint, end of the run or batch-size
-        change can fall due. A chunk cut short still runs its remaining steps as no-ops, updates computed
+        """Whether learning has started and a whole chunk runs before the next metrics row, checkpoint, end
+        of the run or batch-size change can fall due. A chunk cut short still runs its remaining steps as no-ops, updates computed
         and dropped (the program's length is fixed), so a chunk that would be cut is run step by step
         instead: the same steps and results, no update wasted. A vector step stores at most `num_envs`
         rows per lane (fewer at a reset step) and adds at most `updates_per_call` updates; only a stop rule
         (max_episodes, solved_return) or an interrupt still ends a chunk early."""
         k_steps, n_envs = hc.host_scan_steps, hc.num_envs
         gap = min(next_eval, next_checkpoint, hc.total_env_steps) - env_steps
-        return (gap > (k_steps - 1) * n_envs
+        # before learning starts (and while a resume refills the buffer) no step keeps its updates: step by
+        # step runs the store-only program there, where a chunk would compute every step's updates and drop them
+        gate = learning_starts if learning_starts is not None else hc.batch_size_at(updates)
+        return (env_steps >= max(gate, refilled_at) and gap > (k_steps - 1) * n_envs
                 and hc.batch_size_at(updates + k_steps * hc.updates_per_call) == hc.batch_size_at(updates))
 
     def one_step() -> tuple[Any, bool]:
