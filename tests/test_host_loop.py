@@ -544,6 +544,26 @@ def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
     assert int(last["episodes"]) == len(rows)
 
 
+def test_env_seeds_share_no_stream_between_seeds_or_lanes():
+    """Lane s (and the run of seed s) seeds its envs apart from every other seed's: seed + i per env gave
+    seeds 0 and 1 at 4 envs three of their four streams, the same initial states all run long."""
+    from tqc_jax.host_loop import HostConfig, env_seeds, reset_seeds
+
+    lanes = env_seeds(HostConfig(seed=0, num_seeds=3, num_envs=4), np.zeros(3, int))
+    assert len(set(lanes)) == 12
+    for s in range(3):  # lane s resets its envs as the run of seed s does
+        assert env_seeds(HostConfig(seed=s, num_envs=4), np.zeros(1, int)) == lanes[4 * s:4 * s + 4]
+    assert set(env_seeds(HostConfig(seed=0, num_envs=4), np.ones(1, int))).isdisjoint(lanes)  # a resume: new ones
+    assert set(reset_seeds(0, 1, 0, 4)).isdisjoint(lanes)  # evaluation's are not training's
+    env = GymVectorEnv("Pendulum-v1", num_envs=12)
+    first = env.reset(seed=lanes)
+    assert len(np.unique(first.round(6), axis=0)) == 12  # twelve initial states, none shared
+    for _ in range(200):  # and after the 200-step episodes' resets (gymnasium's own generators): still apart
+        step = env.step(np.zeros((12, 1), np.float32))
+    assert np.all(step["truncated"]) and len(np.unique(step["next_obs"].round(6), axis=0)) == 12
+    env.close()
+
+
 def test_loading_an_async_run_steps_its_evaluation_in_this_process(lanes_run, tmp_path, monkeypatch):
     """A run trained with async envs: load_policy's one env (made for the sizes) and an evaluation of more episodes
     than this process may use cores are sync vector envs, not a worker process per episode; the numbers are the

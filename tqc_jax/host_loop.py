@@ -652,7 +652,8 @@ class NStepPacker:
         return packed
 
 
-def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats, seed: int) -> dict:
+def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats,
+             seed: int | list[int]) -> dict:
     """One episode per eval env with the deterministic policy: return and length statistics."""
     obs = eval_env.reset(seed=seed)
     n = eval_env.num_envs
@@ -673,13 +674,19 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
                 eval_length_min=float(np.min(lengths)), eval_length_max=float(np.max(lengths)))
 
 
-def env_seeds(cfg: HostConfig, episodes: np.ndarray) -> int | list[int]:
-    """Seeds for `env.reset`: env i of lane s gets (seed + s) + 7919 · (lane s's episodes so far) + i, so a
-    lane resets its envs as the run of seed + s would, and a resume draws new episodes, not the first
-    ones again. Without lanes the one int gymnasium spreads as base + i."""
-    if cfg.num_seeds == 1:
-        return cfg.seed + 7919 * int(episodes[0])
-    return [cfg.seed + s + 7919 * int(episodes[s]) + i for s in range(cfg.num_seeds) for i in range(cfg.num_envs)]
+def reset_seeds(seed: int, kind: int, count: int, n: int) -> list[int]:
+    """`n` env seeds (one per env) for a reset of the run of seed `seed`: drawn by NumPy's SeedSequence from
+    (seed, kind, count), so runs and lanes of different seeds share no env stream. (seed + i per env, as
+    gymnasium spreads one int, gave seeds 0 and 1 at 8 envs 7 of their 8 streams: correlated seeds, a spread
+    across seeds too small.) kind 0: training (count: the episodes so far, so a resume draws new episodes, not
+    the first ones again); 1: evaluation (count: the env step it is taken at)."""
+    return [int(x) for x in np.random.SeedSequence((seed, kind, count)).generate_state(n)]
+
+
+def env_seeds(cfg: HostConfig, episodes: np.ndarray) -> list[int]:
+    """Seeds for the training env's `reset`, env i of lane s (row s·num_envs + i) the i-th of lane s's
+    `reset_seeds(seed + s, 0, its episodes so far)`: a lane resets its envs as the run of seed + s would."""
+    return [x for s in range(cfg.num_seeds) for x in reset_seeds(cfg.seed + s, 0, int(episodes[s]), cfg.num_envs)]
 
 
 def check_state(trainer: HostTrainer, env, state: HostState) -> None:
@@ -792,7 +799,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     obs = env.reset(seed=env_seeds(hc, lane_episodes))
     check_finite("observation", obs, lambda: lane_steps, "from the reset ")  # the first rows' obs, and the normaliser's
-    eval_seed = hc.seed + 1
     if lanes == 1:
         key, act_key = jax.random.split(key)
     else:  # each lane's key split as its own run's is
@@ -929,7 +935,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             t_e = time.perf_counter()
             try:
                 results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
-                                    eval_seed + s + env_steps) for s in range(lanes)]
+                                    reset_seeds(hc.seed + s, 1, env_steps, eval_env.num_envs))
+                           for s in range(lanes)]
             except ENDED_WORKER_ERRORS:
                 if not interrupt.requested:
                     raise
