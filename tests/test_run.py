@@ -790,6 +790,24 @@ def test_tuned_env_presets_are_the_benchmarked_presets(env_name, preset):
     assert cfg.algo.n_quantiles == 25 and cfg.algo.actor_hidden == [256, 256]
 
 
+@pytest.mark.parametrize("env_name", ["hopper_v5", "halfcheetah_v5", "walker2d_v5", "ant_v5", "humanoid_v5"])
+def test_mujoco_v5_presets_are_the_papers_setup_and_leave_an_algo_presets_loop_keys_to_it(env_name):
+    """The TQC paper's MuJoCo setup (REFERENCE.md section 1: one env, UTD 1, batch 256, 10k random steps, its d
+    per task) under algo=tqc; under algo=droq and algo=tqc_plus their own UTD, random steps and batches win
+    (a v5 preset that set utd 1 gave DroQ UTD 1 with its policy_delay 20: the actor stepped once per 20 env steps)."""
+    from hydra import compose, initialize_config_dir
+
+    d = dict(hopper_v5=5, halfcheetah_v5=0, walker2d_v5=2, ant_v5=2, humanoid_v5=2)[env_name]
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        tqc, droq, plus = (compose("config", overrides=[f"env={env_name}", f"algo={a}"]) for a in ("tqc", "droq", "tqc_plus"))
+    assert (tqc.num_envs, tqc.utd, tqc.batch_size, tqc.warmup_steps, tqc.learning_starts) == (1, 1.0, 256, 10_000, 10_000)
+    assert (tqc.algo.n_critics, tqc.algo.n_quantiles, tqc.algo.n_dropped_per_critic) == (5, 25, d)
+    assert (droq.utd, droq.algo.policy_delay, droq.warmup_steps, droq.num_envs) == (20.0, 20, 5000, 1)
+    assert droq.algo.critic_dropout == 0.01 and droq.algo.critic_layer_norm and droq.algo.n_critics == 2
+    assert (plus.utd, plus.batch_size_start, plus.batch_size, plus.warmup_steps, plus.learning_starts) == \
+        (4.0, 32, 256, 2000, None)
+
+
 def test_benchmark_preset_settings_replace_the_named_presets_fields_and_bad_ones_are_named():
     """trainer_vs_brax's `PRESET/KEY=VALUE` variants, a tuning sweep's runs: each setting lands in the
     config it names, the rest is the preset; an unknown key or a value that is no literal fails by name."""

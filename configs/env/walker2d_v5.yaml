@@ -1,15 +1,13 @@
 # @package _global_
 # gymnasium Walker2d-v5 (MuJoCo, CPU), the TQC paper's setup: 1 env, UTD 1, batch 256, d=2 of 25 per critic, 10k random steps
+# (UTD 1, batch 256 and the 10k random steps are config.yaml's defaults, not set here, so that an algo preset's
+# own win: algo=droq runs its utd 20 and 5,000 random steps, algo=tqc_plus its utd 4 and batch schedule)
 env:
   name: walker2d_v5
   vectorization: sync
   episode_length: null
 num_envs: 1
 total_env_steps: 1000000
-utd: 1.0
-batch_size: 256
-warmup_steps: 10000
-learning_starts: 10000
 normalize_obs: false
 buffer_capacity: 1000000
 algo:
