@@ -265,7 +265,7 @@ def test_droq_preset_learns_pendulum_v1_in_a_thousand_env_steps(tmp_path):
     assert float(last["eval_return_mean"]) > _random_pendulum_return() + 700, last["eval_return_mean"]
 
 
-def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path):
+def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path, capsys):
     from tqc_jax import checkpoint
 
     run_dir = run(_cfg(tmp_path, "m", "total_env_steps=100000", "max_episodes=5", "warmup_steps=50",
@@ -277,6 +277,37 @@ def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path):
     assert checkpoint.latest(run_dir / "checkpoints")[0] == int(last["env_steps"]) < 100
     shares = [float(last[k]) for k in ("env_share", "dispatch_share", "wait_share")]  # where the loop's time went
     assert all(0 < x < 1 for x in shares) and sum(shares) <= 1
+    # resumed as it is, the run is complete (its stop rule held): no step, row, checkpoint or policy more
+    from tqc_jax.run import resume_config
+
+    files = {p_: p_.read_bytes() for p_ in (run_dir / "metrics.csv", run_dir / "episodes.csv")}
+    before = (checkpoint.steps(run_dir / "checkpoints"), checkpoint.steps(run_dir / "policy"))
+    run(resume_config(run_dir, []))
+    assert "resume: the run is complete (it stopped on its stop rule" in capsys.readouterr().out
+    assert (checkpoint.steps(run_dir / "checkpoints"), checkpoint.steps(run_dir / "policy")) == before
+    assert all(p_.read_bytes() == b for p_, b in files.items())
+
+
+def test_a_failed_evaluation_does_not_cost_the_checkpoint_due(tmp_path, monkeypatch):
+    """The eval env fails at the run's last evaluation (simulated): the error reaches the user, and the final
+    checkpoint and policy, of a whole and finite state, are written as they would have been."""
+    import tqc_jax.host_loop as host_loop
+    from tqc_jax import checkpoint
+
+    real, calls = host_loop.evaluate, {"n": 0}
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("the eval simulator broke")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(host_loop, "evaluate", failing)
+    with pytest.raises(RuntimeError, match="the eval simulator broke"):
+        run(_cfg(tmp_path, "e", "total_env_steps=200", "warmup_steps=50", "learning_starts=50", "eval_every=100",
+                 "checkpoint_every=100"))
+    assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [100, 200]
+    assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "policy")] == [200]
 
 
 def test_presets_async_vectorization_and_clear_errors():

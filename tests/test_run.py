@@ -468,6 +468,104 @@ def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, mo
     assert checkpoint.latest(tmp_path / "nan" / "checkpoints")[0] == 128
 
 
+class HugeObsPendulum(Pendulum):
+    """The 20th step of every episode observes 1e20: finite (no observation check fires), but its square
+    overflows the float32 normaliser's variance, after which every normalised observation is 0."""
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        t = state.info.get("t", jnp.zeros(())) + 1
+        return state.replace(obs=jnp.where(t == 20, 1e20, state.obs), info=dict(state.info, t=t))
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(info=dict(state.info, t=jnp.zeros(())))
+
+
+def test_a_normaliser_gone_non_finite_is_never_checkpointed_and_keep_checkpoints_keeps_the_good_one(
+        tmp_path, monkeypatch):
+    """Step 20 of 8 envs (env step 160) overflows the normaliser: the next logging point (256) stops the run
+    naming it, before its checkpoint; keep_checkpoints=1 keeps the one at 128, whose normaliser is finite."""
+    cfg = _faulty_env_cfg(tmp_path, monkeypatch, HugeObsPendulum)
+    cfg["keep_checkpoints"] = 1
+    with pytest.raises(NonFiniteError, match=r"non-finite parameter or normaliser value at env step 256 "):
+        run(cfg)
+    assert [s for s, _ in checkpoint.steps(tmp_path / "nan" / "checkpoints")] == [128]
+    good = checkpoint.restore(checkpoint.latest(tmp_path / "nan" / "checkpoints")[1], _template(cfg))
+    assert np.isfinite(np.asarray(good.obs_stats.var)).all() and np.asarray(good.obs_stats.var).max() < 1e3
+
+
+def test_nan_parameters_from_a_rows_last_update_are_never_checkpointed(tmp_path, monkeypatch):
+    """A row's losses are from before each update's step, so a NaN gradient in the last update before a
+    checkpoint shows in no loss: the parameters themselves are checked there (simulated: the iteration that
+    ends at env step 512 hands back NaN actor parameters and its finite metrics)."""
+    import tqc_jax.run as run_module
+
+    real = run_module.compile_concurrently
+
+    def poisoned_at_512(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+
+        def iteration(state):
+            state, metrics = trainer.iteration(state)
+            if int(state.env_steps) == 512:
+                actor = jax.tree.map(lambda x: x * jnp.nan, state.agent.actor_params)
+                state = state._replace(agent=state.agent._replace(actor_params=actor))
+            return state, metrics
+
+        return trainer._replace(iteration=iteration)
+
+    monkeypatch.setattr(run_module, "compile_concurrently", poisoned_at_512)
+    with pytest.raises(NonFiniteError, match=r"non-finite parameter or normaliser value at env step 512 "):
+        run(tiny_cfg(tmp_path / "p", "checkpoint_every=256", "eval_every=256", "keep_checkpoints=1"))
+    assert [s for s, _ in checkpoint.steps(tmp_path / "p" / "checkpoints")] == [256]
+    assert np.all(np.isfinite(np.asarray(load_policy(tmp_path / "p")(np.zeros((1, 3), np.float32)))))
+
+
+def test_a_failed_final_evaluation_does_not_cost_the_final_checkpoint(tmp_path, monkeypatch):
+    """The run's last evaluation runs out of memory (simulated): the error reaches the user, and the training
+    state, whole and finite, is checkpointed at the end as it would have been."""
+    import tqc_jax.run as run_module
+
+    real = run_module.compile_concurrently
+
+    def failing_last_eval(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+        calls = {"n": 0}
+
+        def evaluate(*a):
+            calls["n"] += 1
+            if calls["n"] == 2:  # evaluations at 512 and 1024
+                raise MemoryError("RESOURCE_EXHAUSTED: simulated out of memory in the evaluation")
+            return trainer.evaluate(*a)
+
+        return trainer._replace(evaluate=evaluate)
+
+    monkeypatch.setattr(run_module, "compile_concurrently", failing_last_eval)
+    with pytest.raises(MemoryError, match="simulated out of memory"):
+        run(tiny_cfg(tmp_path / "e"))
+    assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [512, 1024]
+    assert (tmp_path / "e" / "policy" / "step_1024").is_dir()
+
+
+def test_nonfinite_learned_lanes_names_each_lane():
+    """The check at every logging point reduces each lane of a stacked (host-loop lanes) state apart."""
+    from types import SimpleNamespace
+
+    from tqc_jax.run import check_learned_state, nonfinite_learned_lanes
+
+    agent = {"w": np.ones((3, 4, 2), np.float32), "count": np.zeros((3,), np.int32)}
+    stats = {"var": np.ones((3, 5), np.float32)}
+    assert nonfinite_learned_lanes(SimpleNamespace(agent=agent, obs_stats=stats), 3) == []
+    agent["w"][1, 2, 0] = np.nan
+    stats["var"][2, 4] = np.inf
+    state = SimpleNamespace(agent=agent, obs_stats=stats)
+    assert nonfinite_learned_lanes(state, 3) == [1, 2]
+    assert nonfinite_learned_lanes(SimpleNamespace(agent=agent["w"][1], obs_stats={}), 1) == [0]
+    with pytest.raises(NonFiniteError, match=r"at env step 7 .* in the lanes of seeds \[11, 12\]; the run stopped"):
+        check_learned_state(7, state, [10, 11, 12])
+
+
 def _template(cfg):
     from tqc_jax.run import build
 

@@ -724,7 +724,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
-                             last_wall_s, save_on_interrupt, save_state)
+                             last_wall_s, save_on_interrupt, save_state, check_learned_state)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -906,7 +906,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     def log_point(stop: bool) -> None:
         """The metrics row (evaluation, CSV, TensorBoard) and the checkpoint due after the last vector step."""
-        nonlocal phase, next_eval, next_checkpoint, last_eval, t_row
+        nonlocal phase, next_checkpoint, t_row
         finished = env_steps >= hc.total_env_steps or stop
         if lanes > 1:  # the mean over lanes
             row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
@@ -929,6 +929,24 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                     raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
                                          f"{bad}; the run stopped")
         _check_finite(env_steps, row, obs)
+        check_learned_state(env_steps, current_state()[1], seeds)
+        checkpoint_due = env_steps >= next_checkpoint or finished
+        try:
+            eval_ended = write_row(row, finished)
+        finally:  # an evaluation or a row that failed does not cost the checkpoint due
+            if checkpoint_due:
+                save_state(run_dir / "checkpoints", *current_state(), cfg)
+                next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
+        if progress is not None:
+            progress.show(env_steps, last_eval, newline=True)
+        t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
+        if eval_ended:  # here too where this was the run's last row: the run was interrupted, not finished
+            interrupt.check()
+
+    def write_row(row: dict, finished: bool) -> bool:
+        """The row's evaluation (if due), CSV line and TensorBoard scalars; whether a Ctrl-C ended the
+        evaluation's async workers (the row is then written without it)."""
+        nonlocal next_eval, last_eval
         agent_state, _, stats, _ = carry
         eval_ended = False
         if env_steps >= next_eval or finished:
@@ -956,14 +974,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 if math.isfinite(v):
                     writer.add_scalar(k_, v, env_steps)
             writer.flush()
-        if env_steps >= next_checkpoint or finished:
-            save_state(run_dir / "checkpoints", *current_state(), cfg)
-            next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
-        if progress is not None:
-            progress.show(env_steps, last_eval, newline=True)
-        t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
-        if eval_ended:  # here too where this was the run's last row: the run was interrupted, not finished
-            interrupt.check()
+        return eval_ended
 
     def report_stop() -> None:
         def why(s: int) -> str:
@@ -1098,6 +1109,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     interrupt = DeferredInterrupt().install()
     try:
+        if resumed_at is not None and stop_rule():  # it ended on its stop rule: nothing is left to train
+            print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: "
+                  f"max_episodes={hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or "
+                  f"solved_return to train on", flush=True)
+            return
         if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
             run_scan_mode()
         else:

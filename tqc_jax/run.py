@@ -457,13 +457,16 @@ def run(cfg: Any, name: str | None = None) -> Path:
                     row = {k: v for k, v in row.items() if k in _ITERATION_KEYS}  # as the host loop's), not 0.0
                 watch.check()  # before the losses: a bad reward or observation is the cause a NaN loss follows from
                 _check_finite(step, row, state.env_state.obs)
+                check_learned_state(step, state)
                 evaluation = None
                 if done_it % eval_every == 0 or done_it == n_iterations:
                     k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
                     evaluation = (state.agent, state.obs_stats, k)
-                log.add(row, evaluation, wait=done_it == n_iterations)
-                if done_it % checkpoint_every == 0 or done_it == n_iterations:
-                    save_state(run_dir / "checkpoints", step, state, cfg)
+                try:
+                    log.add(row, evaluation, wait=done_it == n_iterations)
+                finally:  # an evaluation that failed (out of memory, say) does not cost the checkpoint due
+                    if done_it % checkpoint_every == 0 or done_it == n_iterations:
+                        save_state(run_dir / "checkpoints", step, state, cfg)
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
@@ -829,6 +832,33 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
         found = checkpoint.latest(run_dir / "checkpoints")
         _say(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
              f"the last checkpoint is {found[1] if found else 'none'}")
+
+
+def nonfinite_learned_lanes(state: Any, lanes: int = 1) -> list[int]:
+    """The lanes (0 .. lanes − 1; [0] without lanes) whose agent (networks, targets, temperature, optimiser
+    moments) or observation normaliser holds a non-finite value, checked on the state's device (one small
+    array comes back); the buffer is left out."""
+    leaves = [x for x in jax.tree.leaves((state.agent, state.obs_stats))
+              if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
+    if not leaves:
+        return []
+    per_leaf = [jnp.isfinite(x).reshape((lanes, -1) if lanes > 1 else (1, -1)).all(axis=1) for x in leaves]
+    finite = np.asarray(jnp.stack(per_leaf).all(axis=0))
+    return [int(i) for i in np.flatnonzero(~finite)]
+
+
+def check_learned_state(step: int, state: Any, seeds: list[int] | None = None) -> None:
+    """Stop (NonFiniteError) where the state's agent or normaliser went non-finite: at every logging point,
+    before its checkpoint. A row's losses are from before each update's step, so a NaN gradient in a row's
+    last update, or a normaliser overflowed by a huge but finite observation, shows in no row; saved, it
+    would be resumed from, and keep_checkpoints would prune the good checkpoints behind it. `seeds`: a host
+    run's lanes, named in the message."""
+    bad = nonfinite_learned_lanes(state, len(seeds) if seeds else 1)
+    if bad:
+        raise NonFiniteError(f"non-finite parameter or normaliser value at env step {step} (the networks, their "
+                             f"optimiser state or the observation normaliser)"
+                             + (f" in the lanes of seeds {[seeds[i] for i in bad]}" if seeds and len(seeds) > 1 else "")
+                             + "; the run stopped and the last checkpoint, from before it, is kept")
 
 
 def _learned_state_finite(state: Any) -> bool:
