@@ -44,3 +44,18 @@ def test_a_part_of_the_state_is_read_alone_from_an_abstract_template(tmp_path):
     shifted = jax.eval_shape(lambda: dict(state, actor=dict(state["actor"], extra=jnp.ones(2))))
     with pytest.raises(ValueError, match="holds 4 arrays, the template 5"):  # zero-size leaves are not saved
         checkpoint.restore_part(path, shifted, lambda s: s["stats"])
+
+
+def test_a_save_removes_the_temporary_folders_of_saves_killed_hard(tmp_path):
+    """orbax writes step_N.orbax-checkpoint-tmp... and renames it when done; a kill mid-save leaves it, and
+    orbax removes it only where the same step is saved again. The next save here removes it."""
+    from tqc_jax import checkpoint
+
+    left = tmp_path / "step_2.orbax-checkpoint-tmp-1734567890"
+    (left / "d").mkdir(parents=True)
+    (left / "d" / "x").write_bytes(b"0" * 100)
+    other = tmp_path / "notes.orbax-checkpoint-tmp"  # not a step's: left alone
+    other.mkdir()
+    checkpoint.save(tmp_path, 3, {"w": np.arange(3.0)})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.orbax-checkpoint-tmp", "step_3"]
+    assert [s for s, _ in checkpoint.steps(tmp_path)] == [3]

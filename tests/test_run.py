@@ -180,6 +180,10 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
     with pytest.raises(ValueError, match=r"n_step=3 differs from the run's n_step=1: the checkpoint's state holds"):
         resume_config(saved("device_n", "pendulum", n_step=1), ["n_step=3"])
     assert resume_config(saved("host_n", "gym", n_step=1), ["n_step=3"])["n_step"] == 3
+    # on device the budget, rows and checkpoints count whole iterations of num_envs x unroll_length
+    with pytest.raises(ValueError, match=r"unroll_length=3 differs from the run's unroll_length=4: the run's steps "
+                                         r"are whole iterations"):
+        resume_config(saved("device_u", "pendulum", unroll_length=4), ["unroll_length=3"])
 
 
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
@@ -1145,11 +1149,63 @@ def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, mon
     """orbax's forced save deletes the old directory before writing: a second signal there would leave none."""
     import tqc_jax.run as run_module
 
-    (tmp_path / "checkpoints" / "step_512").mkdir(parents=True)  # written just before, or resumed from
+    step_dir = tmp_path / "checkpoints" / "step_512"
+    step_dir.mkdir(parents=True)  # a partial copy (no orbax metadata): the interrupt's checkpoint replaces it
+    saved = []
+    monkeypatch.setattr(run_module, "save_state", lambda directory, step, state, cfg: saved.append(step) or step_dir)
+    monkeypatch.setattr(run_module, "_learned_state_finite", lambda state: True)
+    run_module.save_on_interrupt(tmp_path, lambda: (512, None), {})
+    assert saved == [512] and "interrupted at env step 512: checkpoint" in capsys.readouterr().out
+    for name in checkpoint._COMPLETE:  # a whole one holds this very state (written just before, or resumed from)
+        (step_dir / name).write_text("{}")
     monkeypatch.setattr(run_module, "save_state", lambda *a, **k: pytest.fail("rewrote step_512"))
     run_module.save_on_interrupt(tmp_path, lambda: (512, None), {})
     assert "interrupted at env step 512" in capsys.readouterr().out
-    assert (tmp_path / "checkpoints" / "step_512").is_dir()
+    assert step_dir.is_dir()
+
+
+def test_a_second_signal_inside_an_iteration_exits_as_an_interrupt_with_the_checkpoints_intact(tmp_path, monkeypatch,
+                                                                                                capsys):
+    """The iteration had taken (donated) the state when the signal came: nothing of it can be read or saved, and
+    the run says so and ends as an interrupt (exit 130 from the CLI), not with "Array has been deleted"."""
+    import tqc_jax.run as run_module
+
+    real = run_module.compile_concurrently
+
+    def interrupted_inside(*args, **kwargs):
+        trainer = real(*args, **kwargs)
+        calls = {"n": 0}
+
+        def iteration(state):
+            calls["n"] += 1
+            out = trainer.iteration(state)  # donates `state`
+            if calls["n"] == 20:
+                raise KeyboardInterrupt
+            return out
+
+        return trainer._replace(iteration=iteration)
+
+    monkeypatch.setattr(run_module, "compile_concurrently", interrupted_inside)
+    with pytest.raises(KeyboardInterrupt):
+        run(tiny_cfg(tmp_path / "s", "checkpoint_every=256", "eval_every=256"))
+    assert "interrupted inside an iteration (a second signal)" in capsys.readouterr().out
+    assert [s_ for s_, _ in checkpoint.steps(tmp_path / "s" / "checkpoints")] == [256, 512]
+
+
+def test_load_policy_after_a_resume_from_an_older_checkpoint_is_that_checkpoints_then_the_resumed_runs(tmp_path):
+    """The newest checkpoint lost (a partial copy, removed): until the resumed run saves, the run's policy is
+    its newest checkpoint's, not the abandoned newest policy file; after, the resumed run's own."""
+    import shutil
+
+    from tqc_jax.run import resume_config
+
+    run_dir = run(tiny_cfg(tmp_path / "p", "checkpoint_every=256", "eval_every=512"))
+    shutil.rmtree(run_dir / "checkpoints" / "step_1024")
+    obs = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(load_policy(run_dir)(obs)), np.asarray(load_policy(run_dir, step=768)(obs)))
+    run(resume_config(run_dir, ["total_env_steps=896"]))
+    assert [s_ for s_, _ in checkpoint.steps(run_dir / "policy")] == [896]
+    np.testing.assert_array_equal(np.asarray(load_policy(run_dir)(obs)), np.asarray(load_policy(run_dir, step=896)(obs)))
 
 
 def test_metrics_log_holds_rows_while_evaluate_compiles_then_writes_them_in_order(tmp_path):

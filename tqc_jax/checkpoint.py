@@ -38,7 +38,19 @@ def save(directory: str | Path, step: int, state: Any) -> Path:
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(path, flat, force=True)
     checkpointer.wait_until_finished()
+    remove_partial_saves(path.parent)
     return path
+
+
+def remove_partial_saves(directory: str | Path) -> None:
+    """Remove the temporary folders (`step_N.orbax-checkpoint-tmp...`) of saves killed hard: orbax writes there
+    and renames when done, and removes one only where the same step is saved again, so each kill mid-save
+    left its (up to buffer-sized) folder behind. Called once a save here is complete; one writer a run."""
+    directory = Path(directory)
+    if directory.is_dir():
+        for p in directory.iterdir():
+            if _STEP_DIR.match(p.name.split(".orbax-checkpoint-tmp")[0]) and ".orbax-checkpoint-tmp" in p.name:
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
 def restore(path: str | Path, template: Any) -> Any:

@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import sys
 import time
 from concurrent.futures import Future
@@ -470,6 +471,11 @@ def run(cfg: Any, name: str | None = None) -> Path:
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
+        if any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array)):
+            found = checkpoint.latest(run_dir / "checkpoints")  # a second signal, inside the iteration that took
+            _say(f"interrupted inside an iteration (a second signal): the state was handed to it, so nothing is "
+                 f"saved; the last checkpoint is {found[1] if found else 'none'}; continue with resume={run_dir}")
+            raise
         # a reward or observation gone non-finite since the last logging point must not reach a checkpoint:
         # the run then stops on that (NonFiniteError) and the last periodic checkpoint stays the good one
         watch.check()
@@ -819,7 +825,8 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
     try:
         step, state = current()
         path = run_dir / "checkpoints" / f"step_{int(step)}"
-        if not path.exists():  # one there holds this very state (written just before, or resumed from):
+        if not checkpoint.is_complete(path):  # a whole one holds this very state (written just before, or resumed
+            # from); an incomplete one (a partial copy) is replaced
             if not _learned_state_finite(state):  # gone non-finite since the last logging point, which checks it
                 found = checkpoint.latest(run_dir / "checkpoints")
                 _say(f"interrupted at env step {step}: the state reached holds a non-finite parameter or "
@@ -898,16 +905,19 @@ def save_policy(run_dir: Path, step: int, state: Any) -> Path:
     run's final policy once the run ends: what `load_policy` reads without building an env or reading a
     checkpoint's buffer. The older one goes once the new one is complete."""
     path = checkpoint.save(run_dir / "policy", step, (state.agent.actor_params, state.obs_stats))
-    checkpoint.prune(run_dir / "policy", 1)  # steps only grow: the one just written is the newest
+    for other_step, other in checkpoint.steps(run_dir / "policy"):  # every other one, a newer one too: a run
+        if other_step != int(step):  # resumed from an older checkpoint left the abandoned newest behind
+            shutil.rmtree(other, ignore_errors=True)
     return path
 
 
 def _saved_policy(run_dir: Path, lane: Any) -> tuple[Callable, int] | None:
     """(`load_policy`'s function, the observation size) from RUN/policy (no env built), or None where the run has
-    none as new as its newest checkpoint (a run from before the policy files, a copy without them)."""
+    none of its newest checkpoint's step (a run from before the policy files, a copy without them, one resumed
+    from an older checkpoint that has not saved since)."""
     found = checkpoint.latest(run_dir / "policy")
     newest = checkpoint.latest(run_dir / "checkpoints")
-    if not (run_dir / POLICY_INFO).exists() or found is None or (newest is not None and newest[0] > found[0]):
+    if not (run_dir / POLICY_INFO).exists() or found is None or (newest is not None and newest[0] != found[0]):
         return None
     from omegaconf import OmegaConf
 
@@ -1279,6 +1289,8 @@ _RESUME_FIXED = {
     "n_step": "the checkpoint's state holds the run's n-step windows",  # on device only: each host row has its own γ^k
     "reward_scale": "the replay buffer holds rewards at the run's scale and the critics learnt values at it",
     "seed": "the checkpoint's state carries the run's random keys, so the run would go on as the old seed's",
+    "unroll_length": "the run's steps are whole iterations of num_envs x unroll_length, its budget, rows and "
+                     "checkpoints counted in them",
     "lane_hparams": "the checkpoint's state holds each lane's settings",
     "algo.name": "the checkpoint holds that algorithm's state",
     "algo.init_alpha": "the checkpoint's state holds α as the run left it",
