@@ -255,6 +255,11 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
     ("algo.gamma=1.0", r"algo.gamma=1.0 is invalid: must be in \[0.0, 1.0\)"),
     ("+env.foo=1", r"env options \['foo'\] are not settings of env=pendulum"),
     ("env.name=pendulm", r"env='pendulm' is unknown: valid names are .*pendulum.*gymnasium \(host\) envs: gym"),
+    ("env.episode_length=0", r"env.episode_length=0 is invalid: must be an integer >= 1"),  # not blamed on n_step
+    ("env.action_repeat=0", r"env.action_repeat=0 is invalid: must be an integer >= 1"),
+    ("env.episode_length=abc", r"env.episode_length='abc' is invalid: must be an integer >= 1"),
+    ("algo=droq", r"utd=20.0 does not apply to on-device .*algo=droq and algo=tqc_plus set it: they are presets "
+                  r"of the host loop. On device the UTD is updates_per_step"),
 ])
 def test_bad_run_settings_are_named_before_anything_is_written(tmp_path, override, message):
     run_dir = tmp_path / "r"

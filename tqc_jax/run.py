@@ -86,6 +86,10 @@ def build(cfg: Any, train_env: bool = True):
     env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
                   action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
                   **env_options(env_cfg))
+    for key in ("episode_length", "action_repeat"):  # before they are computed with: envs.make checks them after
+        value = env_cfg.get(key, 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"env.{key}={value!r} is invalid: must be an integer >= 1")
     agent_steps = -(-env_cfg["episode_length"] // env_kw["action_repeat"])  # an episode's, as EpisodeWrapper counts
     if train_cfg.n_step > agent_steps:
         raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= the {agent_steps} agent steps of an "
@@ -149,8 +153,14 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
     mine = {f.name for f in dataclasses.fields(this)}
     for name, default in defaults.items():
         if name not in mine and name in cfg and cfg[name] != default:
+            hint = ""
+            if other is HostConfig and name in ("utd", "batch_size_start", "batch_growth_updates"):
+                hint = ("; algo=droq and algo=tqc_plus set it: they are presets of the host loop. On device the "
+                        "UTD is updates_per_step (DroQ: algo.critic_dropout=0.01 algo.critic_layer_norm=true "
+                        "algo.policy_delay=N updates_per_step=N on algo=tqc)")
             raise ValueError(f"{name}={cfg[name]!r} does not apply to {where}; leave it at {default!r} "
-                             f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})")
+                             f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})"
+                             + hint)
 
 
 def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = True):
