@@ -1104,9 +1104,10 @@ def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monk
     from tqc_jax.run import _new_run_dir, _swept_keys, _swept_settings
 
     argv = ["-m", "algo.n_dropped_per_critic=2,5", "seed=0,1", "utd=range(1,3)", "algo.critic_hidden=[16,16]",
-            "env=gym", "+env.g=choice(9.8,10)"]
-    swept = _swept_keys(argv)
-    assert swept == ["algo.n_dropped_per_critic", "utd", "env.g"] and _swept_keys(argv[1:]) == []
+            "env=gym", "+env.g=choice(9.8,10)", "algo.actor_hidden=[64,64],[128,128]"]
+    swept = _swept_keys(argv)  # a sweep over lists (Hydra's grammar) is named too
+    assert swept == ["algo.n_dropped_per_critic", "utd", "env.g", "algo.actor_hidden"] and _swept_keys(argv[1:]) == []
+    assert _swept_settings(["algo.actor_hidden=[128,128]"], swept) == "algo.actor_hidden=[128,128]"
     job = ["algo.n_dropped_per_critic=5", "seed=1", "utd=2", "algo.critic_hidden=[16,16]", "env=gym", "+env.g=10"]
     assert _swept_settings(job, swept) == "algo.n_dropped_per_critic=5_utd=2_env.g=10"
     assert _swept_settings(job, []) is None

@@ -1222,12 +1222,18 @@ def _swept_keys(argv: list[str]) -> list[str]:
     run directory names its seed already); none without -m."""
     if not _is_sweep(argv):
         return []
-    keys = []
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser, keys = OverridesParser.create(), []
     for a in argv:
-        key, _, value = a.lstrip("+~").partition("=")
-        if value and not a.startswith("-") and key not in ("seed", "run_dir") and (
-                ("," in value and not value.startswith("[")) or re.match(r"^(range|choice|glob)\(", value)):
-            keys.append(key)
+        if a.startswith("-") or "=" not in a:
+            continue
+        try:  # Hydra's own grammar: `[64,64],[128,128]` sweeps two lists, `[1,2]` is one list
+            (override,) = parser.parse_overrides([a])
+        except Exception:  # noqa: BLE001 - Hydra itself reports a malformed override when it runs
+            continue
+        if override.is_sweep_override() and override.key_or_group not in ("seed", "run_dir"):
+            keys.append(override.key_or_group)
     return keys
 
 
