@@ -616,8 +616,10 @@ class NStepPacker:
     steps left out). Each vector step writes, per env, the transition that
     starts n − 1 vector steps earlier, kept where that start was a real transition (not a next-step
     auto-reset step, which never lies inside a counted sum: it only follows an ended step). The run's
-    first n − 1 vector steps write their one-step transitions. A resume starts a fresh window, as the host
-    simulators restart their episodes anyway."""
+    first n − 1 vector steps write their one-step transitions, so those n − 1 starts per env are stored
+    twice, once with the one-step and once with the n-step target (as on device; (n − 1) × num_envs rows of
+    a run, a few in a million, left so that every vector step stores its rows). A resume starts a fresh
+    window, as the host simulators restart their episodes anyway."""
 
     def __init__(self, n: int, num_rows: int, obs_size: int, action_size: int, gamma: np.ndarray):
         self.n, self.filled = n, 0

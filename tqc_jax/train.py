@@ -178,7 +178,8 @@ def n_step_transition(window: NStepWindow, step: Transition, terminated: jax.Arr
     The sums are `n_step_sums`'. As in the usual n-step SAC, the entropy bonuses of the intermediate steps are
     left out: the target's α log π is the bootstrap step's only. While the window is still filling (the run's
     first n − 1 vector steps), the one-step transition of `step` itself is stored instead: every stored
-    transition is a real one."""
+    transition is a real one, and those n − 1 starts per env are stored again with their n-step targets once
+    the window is full ((n − 1) × num_envs rows of a run, so that each iteration writes a fixed number)."""
     seq = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), (window.obs, window.action, window.reward,
                        window.terminated, window.ended, window.next_obs),
                        (step.obs, step.action, step.reward, terminated, ended, step.next_obs))
