@@ -909,17 +909,21 @@ gym.register("TqcSeedLength-v0", entry_point=SeedLength)
 
 
 def test_a_stop_rule_waits_for_every_lane(tmp_path):
-    """Lane 0 (seed 4: 3-step episodes) reaches max_episodes long before lane 1 (seed 5: 4 steps) does;
+    """Lane 0 (seed 7: 3-step episodes) reaches max_episodes long before lane 1 (seed 8: 4 steps) does;
     the run stops only once lane 1 has too, and lane 0 trains on meanwhile."""
-    run_dir = run(_cfg(tmp_path, "stop", "env.id=TqcSeedLength-v0", "num_envs=1", "num_seeds=2", "seed=4",
+    from tqc_jax.host_loop import reset_seeds
+
+    # each lane's env is reset once with its first seed (SeedLength's length follows from it)
+    assert [3 + reset_seeds(s, 0, 0, 1)[0] % 4 for s in (7, 8)] == [3, 4]
+    run_dir = run(_cfg(tmp_path, "stop", "env.id=TqcSeedLength-v0", "num_envs=1", "num_seeds=2", "seed=7",
                        "max_episodes=12", "total_env_steps=100000", "warmup_steps=20", "learning_starts=20",
                        "eval_every=100000", "checkpoint_every=100000"))
     rows = list(csv.DictReader((run_dir / "episodes.csv").open()))
-    lengths = {s: [int(r["length"]) for r in rows if int(r["seed"]) == s] for s in (4, 5)}
-    assert set(lengths[4]) == {3} and set(lengths[5]) == {4}
+    lengths = {s: [int(r["length"]) for r in rows if int(r["seed"]) == s] for s in (7, 8)}
+    assert set(lengths[7]) == {3} and set(lengths[8]) == {4}
     # an episode of L steps takes L + 1 vector steps (the next-step reset): lane 1's 12 take 60, in
     # which lane 0 ends 15 of its own (a stop at the first lane to get there would give 12 and 9)
-    assert len(lengths[5]) == 12 and len(lengths[4]) == 15
+    assert len(lengths[8]) == 12 and len(lengths[7]) == 15
 
 
 def test_stacked_metrics_read_back_each_metric_with_its_shape_and_lanes():
@@ -1546,8 +1550,9 @@ def test_an_id_without_a_time_limit_is_said_at_start(tmp_path, capsys):
 
 
 class SeededReturns(gym.Env):
-    """Two-step episodes returning 10 or 0 by episode: seed 0's env returns 0 for its first 25 episodes, then 10;
-    seed 1's returns 10 for its first 12, then 0 (it solves at once, then falls back)."""
+    """Two-step episodes returning 10 or 0 by episode: an env first reset with an even seed (seed 0's run) returns 0
+    for its first 25 episodes, then 10; with an odd one (seed 1's) 10 for its first 12, then 0 (it solves at once,
+    then falls back)."""
 
     observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -1573,6 +1578,9 @@ def test_lanes_stop_once_each_has_solved_and_the_last_10_column_waits_for_10_epi
     (its last-10 mean reaching X), even where its later episodes fall back; the run stops once every lane has.
     Lane 1 solves at its episode 10 and falls back from 13; lane 0 reaches a last-10 mean of 5 at its episode 30,
     when lane 1's last 10 are all 0 (a rule needing both at once would never stop)."""
+    from tqc_jax.host_loop import reset_seeds
+
+    assert [reset_seeds(s, 0, 0, 1)[0] % 2 for s in (0, 1)] == [0, 1]  # each lane's first reset seed: its parity
     run_dir = run(_cfg(tmp_path, "solved", "env.id=TqcSeededReturns-v0", "num_envs=1", "num_seeds=2", "seed=0",
                        "solved_return=5", "total_env_steps=100000", "warmup_steps=100000", "learning_starts=100000",
                        "eval_every=100000", "checkpoint_every=100000"))
