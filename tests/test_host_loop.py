@@ -1251,8 +1251,8 @@ def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_p
 
     built = _capture_trainer(monkeypatch)
     run(_cfg(tmp_path, "sched", "total_env_steps=200", "warmup_steps=20", "eval_every=1000", "checkpoint_every=1000",
-             "batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3",
-             "host_scan_steps=16"))
+             "batch_size=32", "batch_size_start=8", "batch_growth_updates=150", "batch_size_steps=3",
+             "host_scan_steps=16"))  # 50 updates a size: a 16-step chunk (32 updates) fits in each once learning
     programs = built["trainer"].scan_programs()
     assert sorted(programs) == [8, 16, 32] and set(programs.values()) == {1}
 
@@ -1374,11 +1374,16 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
     if case == "fault":
         assert found is None  # no periodic checkpoint was due, and a failure is no interrupt
         return
-    assert found[0] == evaluations[1] - (cfg.seed + 1)  # the second evaluation's env step (its seed adds it)
+    from tqc_jax.host_loop import reset_seeds
+
+    def taken_at(seeds):  # the env step an evaluation's seeds are drawn for: reset_seeds(seed, 1, env step, n)
+        return next(e for e in range(1000) if reset_seeds(cfg.seed, 1, e, len(seeds)) == seeds)
+
+    assert found[0] == taken_at(evaluations[1])  # the second evaluation's env step
     if case != "stdout-gone":
         assert f"interrupted at env step {found[0]}: checkpoint" in capsys.readouterr().out
     rows = list(csv.DictReader((tmp_path / "ctrl_c" / "metrics.csv").open()))
-    assert [int(r["env_steps"]) for r in rows] == [evaluations[0] - (cfg.seed + 1), found[0]]
+    assert [int(r["env_steps"]) for r in rows] == [taken_at(evaluations[0]), found[0]]
     assert rows[0]["eval_return_mean"] != "" and rows[1]["eval_return_mean"] == "" and rows[1]["critic_loss"] != ""
 
 

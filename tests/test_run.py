@@ -258,8 +258,9 @@ def test_values_the_loop_rounds_to_whole_iterations_are_named():
     ("env.episode_length=0", r"env.episode_length=0 is invalid: must be an integer >= 1"),  # not blamed on n_step
     ("env.action_repeat=0", r"env.action_repeat=0 is invalid: must be an integer >= 1"),
     ("env.episode_length=abc", r"env.episode_length='abc' is invalid: must be an integer >= 1"),
-    ("algo=droq", r"utd=20.0 does not apply to on-device .*algo=droq and algo=tqc_plus set it: they are presets "
-                  r"of the host loop. On device the UTD is updates_per_step"),
+    ("algo=droq", r"utd=20.0 does not apply to on-device .*where it came from algo=droq or algo=tqc_plus: they are "
+                  r"presets of the host loop. On device updates_per_step counts updates per vector step \(UTD x "
+                  r"num_envs\)"),
 ])
 def test_bad_run_settings_are_named_before_anything_is_written(tmp_path, override, message):
     run_dir = tmp_path / "r"
@@ -555,6 +556,19 @@ def test_a_failed_final_evaluation_does_not_cost_the_final_checkpoint(tmp_path, 
         run(tiny_cfg(tmp_path / "e"))
     assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [512, 1024]
     assert (tmp_path / "e" / "policy" / "step_1024").is_dir()
+
+
+def test_a_fixed_temperature_of_zero_is_no_fault_at_a_logging_point(tmp_path):
+    """autotune_alpha=false init_alpha=0 (no entropy bonus, allowed by the config) has log alpha = -inf: the
+    run trains to the end and checkpoints; the normaliser of a run that does not normalise is not checked."""
+    from types import SimpleNamespace
+
+    from tqc_jax.run import nonfinite_learned_lanes
+
+    run_dir = run(tiny_cfg(tmp_path / "a0", "algo.autotune_alpha=false", "algo.init_alpha=0.0"))
+    assert [s_ for s_, _ in checkpoint.steps(run_dir / "checkpoints")] == [512, 1024]
+    state = SimpleNamespace(agent={"w": np.ones(3, np.float32)}, obs_stats={"var": np.full(3, np.inf, np.float32)})
+    assert nonfinite_learned_lanes(state) == [0] and nonfinite_learned_lanes(state, normaliser=False) == []
 
 
 def test_nonfinite_learned_lanes_names_each_lane():
@@ -1108,6 +1122,7 @@ def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monk
     swept = _swept_keys(argv)  # a sweep over lists (Hydra's grammar) is named too
     assert swept == ["algo.n_dropped_per_critic", "utd", "env.g", "algo.actor_hidden"] and _swept_keys(argv[1:]) == []
     assert _swept_settings(["algo.actor_hidden=[128,128]"], swept) == "algo.actor_hidden=[128,128]"
+    assert _swept_keys(["-m", "algo@pkg=tqc,sac"]) == ["algo@pkg"]  # a group swept into a package, as Hydra names it
     job = ["algo.n_dropped_per_critic=5", "seed=1", "utd=2", "algo.critic_hidden=[16,16]", "env=gym", "+env.g=10"]
     assert _swept_settings(job, swept) == "algo.n_dropped_per_critic=5_utd=2_env.g=10"
     assert _swept_settings(job, []) is None

@@ -617,9 +617,9 @@ class NStepPacker:
     starts n − 1 vector steps earlier, kept where that start was a real transition (not a next-step
     auto-reset step, which never lies inside a counted sum: it only follows an ended step). The run's
     first n − 1 vector steps write their one-step transitions, so those n − 1 starts per env are stored
-    twice, once with the one-step and once with the n-step target (as on device; (n − 1) × num_envs rows of
-    a run, a few in a million, left so that every vector step stores its rows). A resume starts a fresh
-    window, as the host simulators restart their episodes anyway."""
+    twice, once with the one-step and once with the n-step target (as on device; (n − 1) × num_envs rows at
+    the run's start and at each resume, left so that every vector step stores its rows). A resume starts a
+    fresh window, as the host simulators restart their episodes anyway."""
 
     def __init__(self, n: int, num_rows: int, obs_size: int, action_size: int, gamma: np.ndarray):
         self.n, self.filled = n, 0
@@ -726,7 +726,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
-                             last_wall_s, save_on_interrupt, save_state, check_learned_state)
+                             last_wall_s, save_on_interrupt, save_state, check_learned_state, save_after_failure)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -799,6 +799,16 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         raise NonFiniteError(f"non-finite {name} {source}at env step {at}" + (
             f" in the lanes of seeds {[seeds[s] for s in bad_lanes]}" if lanes > 1 else "") + "; the run stopped")
 
+    if resumed_at is not None and (hc.max_episodes is not None or hc.solved_return is not None) and all(
+            (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s] for s in range(lanes)):
+        print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: max_episodes="
+              f"{hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or solved_return to train "
+              f"on", flush=True)  # the stop rule's own test (lane_stopped, below), before any env is stepped
+        if writer is not None:
+            writer.close()
+        for e in (env, eval_env):
+            e.close()
+        return
     obs = env.reset(seed=env_seeds(hc, lane_episodes))
     check_finite("observation", obs, lambda: lane_steps, "from the reset ")  # the first rows' obs, and the normaliser's
     if lanes == 1:
@@ -931,14 +941,17 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                     raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
                                          f"{bad}; the run stopped")
         _check_finite(env_steps, row, obs)
-        check_learned_state(env_steps, current_state()[1], seeds)
+        check_learned_state(env_steps, current_state()[1], seeds, hc.normalize_obs)
         checkpoint_due = env_steps >= next_checkpoint or finished
         try:
             eval_ended = write_row(row, finished)
-        finally:  # an evaluation or a row that failed does not cost the checkpoint due
+        except BaseException:  # an evaluation or a row that failed does not cost the checkpoint due
             if checkpoint_due:
-                save_state(run_dir / "checkpoints", *current_state(), cfg)
-                next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
+                save_after_failure(run_dir, *current_state(), cfg)
+            raise
+        if checkpoint_due:
+            save_state(run_dir / "checkpoints", *current_state(), cfg)
+            next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
         if progress is not None:
             progress.show(env_steps, last_eval, newline=True)
         t_row = time.perf_counter()  # the shares are of the loop: evaluation and checkpoints left out
@@ -1111,17 +1124,12 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     interrupt = DeferredInterrupt().install()
     try:
-        if resumed_at is not None and stop_rule():  # it ended on its stop rule: nothing is left to train
-            print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: "
-                  f"max_episodes={hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or "
-                  f"solved_return to train on", flush=True)
-            return
         if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
             run_scan_mode()
         else:
             run_step_mode()
     except KeyboardInterrupt:
-        save_on_interrupt(run_dir, current_state, cfg)
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs)
         raise
     except ENDED_WORKER_ERRORS as err:
         if not interrupt.requested:
@@ -1132,7 +1140,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
         _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
              f"{type(err).__name__}: {err})")
-        save_on_interrupt(run_dir, current_state, cfg)
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs)
         raise KeyboardInterrupt from err
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()

@@ -155,9 +155,9 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
         if name not in mine and name in cfg and cfg[name] != default:
             hint = ""
             if other is HostConfig and name in ("utd", "batch_size_start", "batch_growth_updates"):
-                hint = ("; algo=droq and algo=tqc_plus set it: they are presets of the host loop. On device the "
-                        "UTD is updates_per_step (DroQ: algo.critic_dropout=0.01 algo.critic_layer_norm=true "
-                        "algo.policy_delay=N updates_per_step=N on algo=tqc)")
+                hint = ("; where it came from algo=droq or algo=tqc_plus: they are presets of the host loop. On "
+                        "device updates_per_step counts updates per vector step (UTD x num_envs), and DroQ's "
+                        "pieces are algo.critic_dropout=0.01 algo.critic_layer_norm=true algo.policy_delay")
             raise ValueError(f"{name}={cfg[name]!r} does not apply to {where}; leave it at {default!r} "
                              f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})"
                              + hint)
@@ -468,16 +468,20 @@ def run(cfg: Any, name: str | None = None) -> Path:
                     row = {k: v for k, v in row.items() if k in _ITERATION_KEYS}  # as the host loop's), not 0.0
                 watch.check()  # before the losses: a bad reward or observation is the cause a NaN loss follows from
                 _check_finite(step, row, state.env_state.obs)
-                check_learned_state(step, state)
+                check_learned_state(step, state, normaliser=train_cfg.normalize_obs)
                 evaluation = None
                 if done_it % eval_every == 0 or done_it == n_iterations:
                     k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
                     evaluation = (state.agent, state.obs_stats, k)
+                due = done_it % checkpoint_every == 0 or done_it == n_iterations
                 try:
                     log.add(row, evaluation, wait=done_it == n_iterations)
-                finally:  # an evaluation that failed (out of memory, say) does not cost the checkpoint due
-                    if done_it % checkpoint_every == 0 or done_it == n_iterations:
-                        save_state(run_dir / "checkpoints", step, state, cfg)
+                except BaseException:  # an evaluation that failed (out of memory, say) does not cost the checkpoint
+                    if due:
+                        save_after_failure(run_dir, step, state, cfg)
+                    raise
+                if due:
+                    save_state(run_dir / "checkpoints", step, state, cfg)
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
@@ -492,7 +496,7 @@ def run(cfg: Any, name: str | None = None) -> Path:
         _check_finite(int(state.env_steps), {}, state.env_state.obs)
         # the checkpoint first, the rows (`finally`) after: writing them may wait for an evaluation still
         # running, and a second signal meanwhile must not cost the checkpoint
-        save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg)
+        save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg, train_cfg.normalize_obs)
         raise
     finally:
         interrupt.restore()
@@ -827,17 +831,22 @@ def _say(message: str) -> None:
         pass
 
 
-def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict) -> None:
+def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict, normaliser: bool = True) -> None:
     """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
     second, immediate interrupt can fall inside a call that donated the state; then the last
     periodic checkpoint is the one to resume from. A state whose networks or normaliser went non-finite
     since the last logging point is not saved: the last good checkpoint stays the latest."""
     try:
         step, state = current()
+        if any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array)):
+            found = checkpoint.latest(run_dir / "checkpoints")  # a second signal inside the step that took it
+            _say(f"interrupted inside a step (a second signal): the state was handed to it, so nothing is saved; "
+                 f"the last checkpoint is {found[1] if found else 'none'}; continue with resume={run_dir}")
+            return
         path = run_dir / "checkpoints" / f"step_{int(step)}"
         if not checkpoint.is_complete(path):  # a whole one holds this very state (written just before, or resumed
             # from); an incomplete one (a partial copy) is replaced
-            if not _learned_state_finite(state):  # gone non-finite since the last logging point, which checks it
+            if not _learned_state_finite(state, normaliser):  # gone non-finite since the last logging point
                 found = checkpoint.latest(run_dir / "checkpoints")
                 _say(f"interrupted at env step {step}: the state reached holds a non-finite parameter or "
                      f"normaliser value (since the last logging point), so it is not checkpointed; the last "
@@ -851,11 +860,15 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
              f"the last checkpoint is {found[1] if found else 'none'}")
 
 
-def nonfinite_learned_lanes(state: Any, lanes: int = 1) -> list[int]:
+def nonfinite_learned_lanes(state: Any, lanes: int = 1, normaliser: bool = True) -> list[int]:
     """The lanes (0 .. lanes − 1; [0] without lanes) whose agent (networks, targets, temperature, optimiser
-    moments) or observation normaliser holds a non-finite value, checked on the state's device (one small
-    array comes back); the buffer is left out."""
-    leaves = [x for x in jax.tree.leaves((state.agent, state.obs_stats))
+    moments) or, with `normaliser` (a run that normalises), observation normaliser holds a non-finite value,
+    checked on the state's device (one small array comes back); the buffer is left out. log α = −inf is a
+    fixed temperature of 0 (`autotune_alpha=false init_alpha=0`, no entropy bonus), not a fault."""
+    agent = state.agent
+    if hasattr(agent, "log_alpha"):
+        agent = agent._replace(log_alpha=jnp.where(jnp.isneginf(agent.log_alpha), 0.0, agent.log_alpha))
+    leaves = [x for x in jax.tree.leaves((agent, state.obs_stats) if normaliser else agent)
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
     if not leaves:
         return []
@@ -864,27 +877,37 @@ def nonfinite_learned_lanes(state: Any, lanes: int = 1) -> list[int]:
     return [int(i) for i in np.flatnonzero(~finite)]
 
 
-def check_learned_state(step: int, state: Any, seeds: list[int] | None = None) -> None:
+def check_learned_state(step: int, state: Any, seeds: list[int] | None = None, normaliser: bool = True) -> None:
     """Stop (NonFiniteError) where the state's agent or normaliser went non-finite: at every logging point,
     before its checkpoint. A row's losses are from before each update's step, so a NaN gradient in a row's
     last update, or a normaliser overflowed by a huge but finite observation, shows in no row; saved, it
     would be resumed from, and keep_checkpoints would prune the good checkpoints behind it. `seeds`: a host
-    run's lanes, named in the message."""
-    bad = nonfinite_learned_lanes(state, len(seeds) if seeds else 1)
+    run's lanes, named in the message; `normaliser`: whether the run normalises (else the unread normaliser is
+    not checked)."""
+    bad = nonfinite_learned_lanes(state, len(seeds) if seeds else 1, normaliser)
     if bad:
         raise NonFiniteError(f"non-finite parameter or normaliser value at env step {step} (the networks, their "
-                             f"optimiser state or the observation normaliser)"
+                             f"optimiser state" + (" or the observation normaliser)" if normaliser else ")")
                              + (f" in the lanes of seeds {[seeds[i] for i in bad]}" if seeds and len(seeds) > 1 else "")
                              + "; the run stopped and the last checkpoint, from before it, is kept")
 
 
-def _learned_state_finite(state: Any) -> bool:
-    """Whether the agent (networks, targets, temperature, optimiser moments) and the observation normaliser of a
-    training state hold only finite values, checked on the state's device (one value comes back); the buffer is
-    left out."""
-    leaves = [x for x in jax.tree.leaves((state.agent, state.obs_stats))
-              if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
-    return bool(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))) if leaves else True
+def _learned_state_finite(state: Any, normaliser: bool = True) -> bool:
+    """Whether the agent and (with `normaliser`) the observation normaliser of a training state hold only finite
+    values (`nonfinite_learned_lanes`, over all lanes at once)."""
+    return not nonfinite_learned_lanes(state, 1, normaliser)
+
+
+def save_after_failure(run_dir: Path, step: int, state: Any, cfg: dict) -> None:
+    """The checkpoint due at a logging point whose evaluation or row failed: the state is whole and was checked
+    finite, so it is saved; a save that fails too is reported, and the first error is the one raised."""
+    try:
+        path = save_state(run_dir / "checkpoints", step, state, cfg)
+        _say(f"the row at env step {step} failed; its checkpoint was written: {path}")
+    except Exception as err:  # noqa: BLE001 - the caller raises the failure that came first
+        found = checkpoint.latest(run_dir / "checkpoints")
+        _say(f"the row at env step {step} failed, and so did its checkpoint ({type(err).__name__}: {err}); the last "
+             f"checkpoint is {found[1] if found else 'none'}")
 
 
 def save_state(directory: Path, step: int, state: Any, cfg: dict) -> Path:
@@ -1233,7 +1256,7 @@ def _swept_keys(argv: list[str]) -> list[str]:
         except Exception:  # noqa: BLE001 - Hydra itself reports a malformed override when it runs
             continue
         if override.is_sweep_override() and override.key_or_group not in ("seed", "run_dir"):
-            keys.append(override.key_or_group)
+            keys.append(override.key_or_group + (f"@{override.package}" if override.package else ""))
     return keys
 
 
@@ -1331,7 +1354,7 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
     saved, cfg = (OmegaConf.create(c) if isinstance(c, dict) else c for c in (saved, cfg))
     host = gym_envs.is_gym(OmegaConf.select(saved, "env.name"))
     fixed = {key: "the checkpoint's state has the run's shapes" for key in _STATE_SHAPE_KEYS}
-    fixed |= {key: why for key, why in _RESUME_FIXED.items() if not (host and key == "n_step")}
+    fixed |= {key: why for key, why in _RESUME_FIXED.items() if not (host and key in ("n_step", "unroll_length"))}
     task = "the env's settings define the task the checkpoint's networks (and its buffer) learnt"
     saved_env = OmegaConf.select(saved, "env", default=None) or {}
     env_keys = set(saved_env) | set(OmegaConf.select(cfg, "env", default=None) or {})
