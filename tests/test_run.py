@@ -1174,7 +1174,7 @@ def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, mon
     step_dir.mkdir(parents=True)  # a partial copy (no orbax metadata): the interrupt's checkpoint replaces it
     saved = []
     monkeypatch.setattr(run_module, "save_state", lambda directory, step, state, cfg: saved.append(step) or step_dir)
-    monkeypatch.setattr(run_module, "_learned_state_finite", lambda state: True)
+    monkeypatch.setattr(run_module, "_learned_state_finite", lambda state, normaliser=True: True)
     run_module.save_on_interrupt(tmp_path, lambda: (512, None), {})
     assert saved == [512] and "interrupted at env step 512: checkpoint" in capsys.readouterr().out
     for name in checkpoint._COMPLETE:  # a whole one holds this very state (written just before, or resumed from)
