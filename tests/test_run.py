@@ -1110,6 +1110,30 @@ def test_a_sweep_with_one_run_dir_for_all_its_jobs_is_refused_before_any_runs():
         refuse(fine)
 
 
+def test_a_sweep_with_a_bad_point_is_refused_before_its_first_job_naming_each_bad_point():
+    """-m: every point is composed and checked as `run` checks it before building (run-level keys, algo config,
+    loop config) before any job trains; on a GPU a bad point used to fail only after the points before it had
+    trained. A valid sweep, one without -m, and a resume sweep pass unchecked here."""
+    from tqc_jax.run import check_sweep, sweep_points
+
+    argv = ["-m", "algo.n_dropped_per_critic=2,40", "algo.critic_hidden=[16],[16,16]", "total_env_steps=64",
+            "hydra.job.chdir=false", "run_dir=/tmp/x/${hydra:job.num}"]
+    points = sweep_points(argv)
+    assert [p[-2:] for p in points] == [
+        ["algo.n_dropped_per_critic=2", "algo.critic_hidden=[16]"], ["algo.n_dropped_per_critic=2", "algo.critic_hidden=[16,16]"],
+        ["algo.n_dropped_per_critic=40", "algo.critic_hidden=[16]"], ["algo.n_dropped_per_critic=40", "algo.critic_hidden=[16,16]"]]
+    assert all(p[:2] == ["total_env_steps=64", "run_dir=/tmp/x/${hydra:job.num}"] for p in points)  # hydra.* left out
+    with pytest.raises(SystemExit, match=r"(?s)the sweep has 2 invalid point\(s\) of 4; no job was run:\n"
+                                         r"  job 2 \(.*n_dropped_per_critic=40 .*\): ValueError: algo.n_dropped_per_"
+                                         r"critic=40 is invalid: must be an integer in \[0, 25\)\n  job 3 "):
+        check_sweep(argv)
+    with pytest.raises(SystemExit, match=r"job 1 \(env=gym env.id=Pendulum-v1 utd=-1\): ValueError: utd=-1"):
+        check_sweep(["-m", "env=gym", "env.id=Pendulum-v1", "utd=1,-1"])  # the host loop's config too
+    check_sweep(["-m", "seed=0,1", "algo.n_dropped_per_critic=0,3"])
+    check_sweep(["algo.n_dropped_per_critic=40"])  # no sweep: the run itself refuses it
+    assert sweep_points(["seed=0,1"]) is None and sweep_points(["-m", "seed=range(0,2000)", "utd=1,2"]) is None
+
+
 def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monkeypatch):
     """-m algo.n_dropped_per_critic=2,5 utd=range(1,3): each job's directory names its own values (seed is in the
     name already; a list value like [16,16] is one value, not a sweep); no -m, no names."""

@@ -66,11 +66,10 @@ def algorithm(cfg: dict) -> tuple[Any, Callable]:
         raise ValueError(f"algo.{err}") from None
 
 
-def build(cfg: Any, train_env: bool = True):
-    """(trainer, train config, training env) from a resolved Hydra/OmegaConf config (or a plain dict).
-    `train_env=False` (loading a policy, evaluating): a gymnasium run's training vector env, num_envs x
-    num_seeds simulators (processes where async), is not made, and None comes back in its place; an
-    on-device env is made either way (it allocates nothing until reset, and its shapes are the state's)."""
+def loop_configs(cfg: Any) -> tuple[Any, Callable, Any]:
+    """What `build` checks and makes before any env or program: (the algo config, its make_agent, the loop's
+    config: TrainConfig on device, HostConfig for gymnasium), each bad value named. A sweep (`-m`) runs this,
+    with `check_run_settings`, on every point before its first job (`check_sweep`)."""
     cfg = _as_dict(cfg)
     envs.check_name(cfg["env"]["name"])  # before either loop's settings: a typo must not be blamed on them
     eval_envs = cfg.get("eval_envs", 16)
@@ -79,22 +78,43 @@ def build(cfg: Any, train_env: bool = True):
     algo_cfg, make_agent = algorithm(cfg)
     env_cfg = cfg["env"]
     if gym_envs.is_gym(env_cfg["name"]):
-        return _build_host(cfg, algo_cfg, make_agent, train_env)
+        _refuse_other_loops_keys(cfg, TrainConfig, HostConfig, "gymnasium (host) environments")
+        for key, default in (("eval_device", None), ("eval_shards", "auto")):
+            if cfg.get(key, default) != default:
+                raise ValueError(f"{key}={cfg[key]!r} does not apply to gymnasium (host) environments: their "
+                                 f"evaluation steps host simulators already; leave it "
+                                 f"{'null' if default is None else default}")
+        host_fields = {f.name for f in dataclasses.fields(HostConfig)}
+        return algo_cfg, make_agent, HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
-    env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
-                  action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
-                  **env_options(env_cfg))
     for key in ("episode_length", "action_repeat"):  # before they are computed with: envs.make checks them after
         value = env_cfg.get(key, 1)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"env.{key}={value!r} is invalid: must be an integer >= 1")
-    agent_steps = -(-env_cfg["episode_length"] // env_kw["action_repeat"])  # an episode's, as EpisodeWrapper counts
+    agent_steps = -(-env_cfg["episode_length"] // env_cfg.get("action_repeat", 1))  # as EpisodeWrapper counts
     if train_cfg.n_step > agent_steps:
         raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= the {agent_steps} agent steps of an "
                          f"episode (env.episode_length={env_cfg['episode_length']} simulator steps, env.action_repeat="
-                         f"{env_kw['action_repeat']}): a return cannot span more steps than an episode has")
+                         f"{env_cfg.get('action_repeat', 1)}): a return cannot span more steps than an episode has")
+    return algo_cfg, make_agent, train_cfg
+
+
+def build(cfg: Any, train_env: bool = True):
+    """(trainer, train config, training env) from a resolved Hydra/OmegaConf config (or a plain dict).
+    `train_env=False` (loading a policy, evaluating): a gymnasium run's training vector env, num_envs x
+    num_seeds simulators (processes where async), is not made, and None comes back in its place; an
+    on-device env is made either way (it allocates nothing until reset, and its shapes are the state's)."""
+    cfg = _as_dict(cfg)
+    algo_cfg, make_agent, train_cfg = loop_configs(cfg)
+    env_cfg = cfg["env"]
+    eval_envs = cfg.get("eval_envs", 16)
+    if gym_envs.is_gym(env_cfg["name"]):
+        return _build_host(cfg, algo_cfg, make_agent, train_cfg, train_env)
+    env_kw = dict(episode_length=env_cfg["episode_length"], backend=env_cfg.get("backend"),
+                  action_repeat=env_cfg.get("action_repeat", 1), reset=env_cfg.get("reset", "fresh"),
+                  **env_options(env_cfg))
     env = envs.make(env_cfg["name"], train_cfg.num_envs, **env_kw)
     eval_device, shards = eval_placement(cfg.get("eval_device"), cfg.get("eval_shards", "auto"), eval_envs)
     with jax.default_device(eval_device):  # the eval env's arrays where it runs (None: the default device)
@@ -163,16 +183,9 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
                              + hint)
 
 
-def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, train_env: bool = True):
+def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig, train_env: bool = True):
     """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
     Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
-    _refuse_other_loops_keys(cfg, TrainConfig, HostConfig, "gymnasium (host) environments")
-    for key, default in (("eval_device", None), ("eval_shards", "auto")):
-        if cfg.get(key, default) != default:
-            raise ValueError(f"{key}={cfg[key]!r} does not apply to gymnasium (host) environments: their evaluation "
-                             f"steps host simulators already; leave it {'null' if default is None else default}")
-    host_fields = {f.name for f in dataclasses.fields(HostConfig)}
-    host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
     env_cfg = dict(cfg["env"])
     name = env_cfg.pop("name")
     eval_env = gym_envs.make_gym(name, cfg.get("eval_envs", 16), seed=host_cfg.seed + 1, **env_cfg)
@@ -536,12 +549,12 @@ _RUN_INTS = (("eval_every", 1), ("checkpoint_every", 1))
 _RUN_BOOLS = ("progress", "checkpoint_buffer")
 
 
-def check_run_settings(cfg: dict) -> None:
+def check_run_settings(cfg: dict, notes: bool = True) -> None:
     """The run-level keys, before anything is built or written: eval_every and checkpoint_every integers >= 1,
     progress and checkpoint_buffer true/false, compilation_cache a path or null, no top-level key the configs do
     not define (a `+key=...` nothing reads), and a note where learning_starts or warmup_steps cover the run (on
     device the last iteration may pass total_env_steps, which the note does not count on), and one naming the
-    TQC-only algo keys that an algo=sac run does not read."""
+    TQC-only algo keys that an algo=sac run does not read (`notes=False`: the checks without the notes)."""
     from tqc_jax.config import _check_int
 
     for key, lo in _RUN_INTS:
@@ -562,6 +575,8 @@ def check_run_settings(cfg: dict) -> None:
     if unknown:
         raise ValueError(f"unknown top-level keys {unknown}: nothing reads them; the keys are those of "
                          f"configs/config.yaml ({', '.join(sorted(known_keys() - {'env', 'algo'}))})")
+    if not notes:  # a sweep's check of its points: each job says its own notes when it runs
+        return
     total = cfg.get("total_env_steps")
     for key in ("learning_starts", "warmup_steps"):
         value = cfg.get(key)
@@ -1281,6 +1296,63 @@ def _refuse_one_run_dir_for_a_sweep(argv: list[str]) -> None:
                                  f"s<seed>_<date-time>)")
 
 
+SWEEP_CHECK_LIMIT = 1024  # a sweep of more points is checked job by job only, as Hydra runs it
+
+
+def sweep_points(argv: list[str]) -> list[list[str]] | None:
+    """Every job's overrides of a `-m` sweep (the product of the swept values, as Hydra's basic sweeper runs
+    them), Hydra's own keys and flags left out; None where they cannot be listed here (a glob over a config
+    group, more than SWEEP_CHECK_LIMIT points) or for no sweep."""
+    if not _is_sweep(argv):
+        return None
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    fixed, swept = [], []
+    try:
+        for o in OverridesParser.create().parse_overrides(
+                [a for a in argv if not a.startswith("-") and "=" in a and not a.lstrip("+~").startswith("hydra")]):
+            key = o.get_key_element()
+            if o.is_sweep_override():
+                swept.append([f"{key}={v}" for v in o.sweep_string_iterator()])
+            else:
+                fixed.append(o.input_line)
+    except Exception:  # noqa: BLE001 - Hydra reports a malformed sweep itself
+        return None
+    if math.prod(len(v) for v in swept) > SWEEP_CHECK_LIMIT:
+        return None
+    return [fixed + list(point) for point in itertools.product(*swept)]
+
+
+def check_sweep(argv: list[str]) -> None:
+    """Check every point of a `-m` sweep as `run` checks its config before it builds anything (the run-level
+    keys, the algo config, the loop's config) and refuse the sweep, naming each bad point and its error,
+    before the first job trains: on a GPU a bad point was found only once the points before it had trained."""
+    points = sweep_points(argv)
+    if not points or any(a.split("=", 1)[0].lstrip("+") == "resume" for a in argv):
+        return
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf, open_dict
+
+    bad = []
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "configs"), version_base=None):
+        for i, point in enumerate(points):
+            try:
+                composed = compose("config", overrides=point, return_hydra_config=True)
+                with open_dict(composed):  # what `${hydra:job.num}` (a per-job run_dir, say) reads
+                    composed.hydra.job.num, composed.hydra.job.id = i, str(i)
+                HydraConfig.instance().set_config(composed)
+                cfg = OmegaConf.to_container(composed, resolve=True)
+                cfg.pop("hydra", None)
+                check_run_settings(cfg, notes=False)
+                loop_configs(cfg)
+            except Exception as err:  # noqa: BLE001 - each point's own error, named below
+                bad.append(f"  job {i} ({' '.join(point)}): {type(err).__name__}: {err}")
+    if bad:
+        raise SystemExit(f"the sweep has {len(bad)} invalid point(s) of {len(points)}; no job was run:\n"
+                         + "\n".join(bad))
+
+
 def _resume_override(arg: str) -> str:
     """A resume's `key=value` as Hydra's `++key=value`: Hydra checks overrides against the default config it
     composes first (env=pendulum), where a key of the run's own env (`env.vectorization` of a gymnasium run, say)
@@ -1307,6 +1379,7 @@ def main() -> None:
     if any(a.startswith("resume=") for a in sys.argv[1:]):
         sys.argv[1:] = [_resume_override(a) for a in sys.argv[1:]]
     _refuse_one_run_dir_for_a_sweep(sys.argv[1:])
+    check_sweep(sys.argv[1:])
     swept = _swept_keys(sys.argv[1:])
     try:
         _main()
