@@ -282,8 +282,10 @@ def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path, ca
 
     files = {p_: p_.read_bytes() for p_ in (run_dir / "metrics.csv", run_dir / "episodes.csv")}
     before = (checkpoint.steps(run_dir / "checkpoints"), checkpoint.steps(run_dir / "policy"))
+    events = sorted((run_dir / "tb").iterdir()) if (run_dir / "tb").is_dir() else []
     run(resume_config(run_dir, []))
     assert "resume: the run is complete (it stopped on its stop rule" in capsys.readouterr().out
+    assert (sorted((run_dir / "tb").iterdir()) if (run_dir / "tb").is_dir() else []) == events  # no new events file
     assert (checkpoint.steps(run_dir / "checkpoints"), checkpoint.steps(run_dir / "policy")) == before
     assert all(p_.read_bytes() == b for p_, b in files.items())
 

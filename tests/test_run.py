@@ -1118,11 +1118,18 @@ def test_a_sweep_with_a_bad_point_is_refused_before_its_first_job_naming_each_ba
 
     argv = ["-m", "algo.n_dropped_per_critic=2,40", "algo.critic_hidden=[16],[16,16]", "total_env_steps=64",
             "hydra.job.chdir=false", "run_dir=/tmp/x/${hydra:job.num}"]
-    points = sweep_points(argv)
-    assert [p[-2:] for p in points] == [
+    points = sweep_points(argv)  # as Hydra's basic sweeper runs them: its job order, hydra.* keys kept
+    assert [p[:2] for p in points] == [
         ["algo.n_dropped_per_critic=2", "algo.critic_hidden=[16]"], ["algo.n_dropped_per_critic=2", "algo.critic_hidden=[16,16]"],
         ["algo.n_dropped_per_critic=40", "algo.critic_hidden=[16]"], ["algo.n_dropped_per_critic=40", "algo.critic_hidden=[16,16]"]]
-    assert all(p[:2] == ["total_env_steps=64", "run_dir=/tmp/x/${hydra:job.num}"] for p in points)  # hydra.* left out
+    assert all(p[2:4] == ["total_env_steps=64", "hydra.job.chdir=False"] and p[4].startswith("run_dir=") for p in points)
+    # a later override of a key replaces an earlier one, as in Hydra's sweeper: one valid job
+    assert sweep_points(["-m", "algo.n_dropped_per_critic=2,40", "algo.n_dropped_per_critic=3"]) == [
+        ["algo.n_dropped_per_critic=3"]]
+    check_sweep(["-m", "algo.n_dropped_per_critic=2,40", "algo.n_dropped_per_critic=3"])
+    # another config directory or name, or a flag that prints instead of running: left to Hydra
+    assert sweep_points(["-m", "-cd", "/elsewhere", "env=mine", "seed=0,1"]) is None
+    assert sweep_points(["-m", "--cfg", "job", "algo.n_dropped_per_critic=40,2"]) is None
     with pytest.raises(SystemExit, match=r"(?s)the sweep has 2 invalid point\(s\) of 4; no job was run:\n"
                                          r"  job 2 \(.*n_dropped_per_critic=40 .*\): ValueError: algo.n_dropped_per_"
                                          r"critic=40 is invalid: must be an integer in \[0, 25\)\n  job 3 "):
@@ -1131,7 +1138,7 @@ def test_a_sweep_with_a_bad_point_is_refused_before_its_first_job_naming_each_ba
         check_sweep(["-m", "env=gym", "env.id=Pendulum-v1", "utd=1,-1"])  # the host loop's config too
     check_sweep(["-m", "seed=0,1", "algo.n_dropped_per_critic=0,3"])
     check_sweep(["algo.n_dropped_per_critic=40"])  # no sweep: the run itself refuses it
-    assert sweep_points(["seed=0,1"]) is None and sweep_points(["-m", "seed=range(0,2000)", "utd=1,2"]) is None
+    assert sweep_points(["seed=0,1"]) is None and sweep_points(["-m", "seed=range(0,200)", "utd=1,2"]) is None
 
 
 def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monkeypatch):

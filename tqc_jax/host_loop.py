@@ -747,6 +747,32 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         if any(dropped):
             print(f"resume: dropped {dropped[0]} metrics rows and {dropped[1]} episodes written after the "
                   f"checkpoint at env step {resumed_at}", flush=True)
+    recent: list[list[float]] = [[] for _ in range(lanes)]
+    solved = [False] * lanes  # the lane's last-10 mean has reached solved_return (its own run would have stopped)
+
+    def add_return(s: int, value: float) -> None:
+        recent[s] = (recent[s] + [value])[-10:]
+        if hc.solved_return is not None and len(recent[s]) == 10 and np.mean(recent[s]) >= hc.solved_return:
+            solved[s] = True
+
+    if episodes_path.exists():  # a resumed run: the last-10 means (and lanes solved) continue from the file
+        import csv
+
+        for r in csv.DictReader(episodes_path.open()):
+            add_return(int(r["seed"]) - hc.seed if lanes > 1 else 0, float(r["return"]))
+
+    if resumed_at is not None and (hc.max_episodes is not None or hc.solved_return is not None) and all(
+            (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s] for s in range(lanes)):
+        print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: max_episodes="
+              f"{hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or solved_return to train "
+              f"on", flush=True)  # the stop rule's own test (lane_stopped, below), before anything is written
+        for e in (env, eval_env):
+            try:
+                e.close()
+            except Exception as err:  # noqa: BLE001 - the run's outcome is that it is complete
+                _say(f"closing {getattr(e, 'env_id', 'the env')}: {type(err).__name__}: {err}")
+        return
+
     writer = _tensorboard(run_dir / "tb", resumed_at)
     eval_every = int(cfg.get("eval_every", 10_000))
     checkpoint_every = int(cfg.get("checkpoint_every", 50_000))
@@ -771,20 +797,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
           + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
     t0, last_eval, metrics = time.time() - last_wall_s(csv_path), float("nan"), {}  # resumed: from the last row's
-    recent: list[list[float]] = [[] for _ in range(lanes)]
-    solved = [False] * lanes  # the lane's last-10 mean has reached solved_return (its own run would have stopped)
-
-    def add_return(s: int, value: float) -> None:
-        recent[s] = (recent[s] + [value])[-10:]
-        if hc.solved_return is not None and len(recent[s]) == 10 and np.mean(recent[s]) >= hc.solved_return:
-            solved[s] = True
-
-    if episodes_path.exists():  # a resumed run: the last-10 means (and lanes solved) continue from the file
-        import csv
-
-        for r in csv.DictReader(episodes_path.open()):
-            add_return(int(r["seed"]) - hc.seed if lanes > 1 else 0, float(r["return"]))
-
     def check_finite(name: str, values: np.ndarray, at_steps: Callable[[], np.ndarray], source: str = "") -> None:
         """Stop, naming the env step (the failing lane's own count, `at_steps()`: worked out only on a failure) and
         the quantity, on a value that is not finite: before it is stored, normalised or checkpointed."""
@@ -799,16 +811,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         raise NonFiniteError(f"non-finite {name} {source}at env step {at}" + (
             f" in the lanes of seeds {[seeds[s] for s in bad_lanes]}" if lanes > 1 else "") + "; the run stopped")
 
-    if resumed_at is not None and (hc.max_episodes is not None or hc.solved_return is not None) and all(
-            (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s] for s in range(lanes)):
-        print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: max_episodes="
-              f"{hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or solved_return to train "
-              f"on", flush=True)  # the stop rule's own test (lane_stopped, below), before any env is stepped
-        if writer is not None:
-            writer.close()
-        for e in (env, eval_env):
-            e.close()
-        return
     obs = env.reset(seed=env_seeds(hc, lane_episodes))
     check_finite("observation", obs, lambda: lane_steps, "from the reset ")  # the first rows' obs, and the normaliser's
     if lanes == 1:
@@ -945,7 +947,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         checkpoint_due = env_steps >= next_checkpoint or finished
         try:
             eval_ended = write_row(row, finished)
-        except BaseException:  # an evaluation or a row that failed does not cost the checkpoint due
+        except KeyboardInterrupt:  # an interrupt: its own checkpoint (the run's handlers)
+            raise
+        except BaseException as err:  # an evaluation or a row that failed does not cost the checkpoint due
+            if isinstance(err, ENDED_WORKER_ERRORS) and interrupt.requested:  # a Ctrl-C that ended the workers
+                raise
             if checkpoint_due:
                 save_after_failure(run_dir, *current_state(), cfg)
             raise

@@ -177,7 +177,7 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
             if other is HostConfig and name in ("utd", "batch_size_start", "batch_growth_updates"):
                 hint = ("; where it came from algo=droq or algo=tqc_plus: they are presets of the host loop. On "
                         "device updates_per_step counts updates per vector step (UTD x num_envs), and DroQ's "
-                        "pieces are algo.critic_dropout=0.01 algo.critic_layer_norm=true algo.policy_delay")
+                        "pieces are algo.critic_dropout=0.01 algo.critic_layer_norm=true and algo.policy_delay=updates_per_step")
             raise ValueError(f"{name}={cfg[name]!r} does not apply to {where}; leave it at {default!r} "
                              f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})"
                              + hint)
@@ -489,6 +489,8 @@ def run(cfg: Any, name: str | None = None) -> Path:
                 due = done_it % checkpoint_every == 0 or done_it == n_iterations
                 try:
                     log.add(row, evaluation, wait=done_it == n_iterations)
+                except KeyboardInterrupt:  # a second signal: the interrupt's own checkpoint (below)
+                    raise
                 except BaseException:  # an evaluation that failed (out of memory, say) does not cost the checkpoint
                     if due:
                         save_after_failure(run_dir, step, state, cfg)
@@ -1296,37 +1298,42 @@ def _refuse_one_run_dir_for_a_sweep(argv: list[str]) -> None:
                                  f"s<seed>_<date-time>)")
 
 
-SWEEP_CHECK_LIMIT = 1024  # a sweep of more points is checked job by job only, as Hydra runs it
+SWEEP_CHECK_LIMIT = 256  # a sweep of more points is checked job by job only, as Hydra runs it (~0.1 s a point here)
+# flags that choose other configs, or print instead of running: the sweep is left to Hydra as it is
+_SWEEP_UNCHECKED_FLAGS = ("-cp", "--config-path", "-cn", "--config-name", "-cd", "--config-dir", "--experimental-rerun",
+                          "-c", "--cfg", "-h", "--help", "--hydra-help", "-i", "--info", "-p", "--package",
+                          "--shell-completion", "-sc")
 
 
 def sweep_points(argv: list[str]) -> list[list[str]] | None:
-    """Every job's overrides of a `-m` sweep (the product of the swept values, as Hydra's basic sweeper runs
-    them), Hydra's own keys and flags left out; None where they cannot be listed here (a glob over a config
-    group, more than SWEEP_CHECK_LIMIT points) or for no sweep."""
-    if not _is_sweep(argv):
+    """Every job's overrides of a `-m` sweep, as Hydra's basic sweeper runs them (its own `split_arguments`:
+    the product of the swept values, a later override of a key replacing an earlier one, `hydra.*` keys
+    kept); None where they are left to Hydra (no sweep, a flag that picks another config or prints, a
+    `hydra.searchpath` or launcher/sweeper choice, more than SWEEP_CHECK_LIMIT points)."""
+    if not _is_sweep(argv) or any(a.split("=", 1)[0] in _SWEEP_UNCHECKED_FLAGS for a in argv):
         return None
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    fixed, swept = [], []
+    args = [a for a in argv if not a.startswith("-")]
+    if any(a.lstrip("+~").startswith(("hydra.searchpath", "hydra/")) for a in args):
+        return None
     try:
-        for o in OverridesParser.create().parse_overrides(
-                [a for a in argv if not a.startswith("-") and "=" in a and not a.lstrip("+~").startswith("hydra")]):
-            key = o.get_key_element()
-            if o.is_sweep_override():
-                swept.append([f"{key}={v}" for v in o.sweep_string_iterator()])
-            else:
-                fixed.append(o.input_line)
-    except Exception:  # noqa: BLE001 - Hydra reports a malformed sweep itself
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+
+        overrides = OverridesParser.create().parse_overrides(args)
+        if math.prod(len(list(o.sweep_string_iterator())) if o.is_sweep_override() else 1 for o in overrides) \
+                > SWEEP_CHECK_LIMIT:
+            return None
+        return [list(job) for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+    except Exception:  # noqa: BLE001 - a malformed sweep, a glob over a config group: Hydra reports it itself
         return None
-    if math.prod(len(v) for v in swept) > SWEEP_CHECK_LIMIT:
-        return None
-    return [fixed + list(point) for point in itertools.product(*swept)]
 
 
 def check_sweep(argv: list[str]) -> None:
     """Check every point of a `-m` sweep as `run` checks its config before it builds anything (the run-level
-    keys, the algo config, the loop's config) and refuse the sweep, naming each bad point and its error,
-    before the first job trains: on a GPU a bad point was found only once the points before it had trained."""
+    keys, the algo config, the loop's config) and refuse the sweep, naming the bad points and their errors,
+    before the first job trains: on a GPU a bad point was found only once the points before it had trained.
+    A point Hydra cannot compose here is left to its job (Hydra's own error, as before)."""
     points = sweep_points(argv)
     if not points or any(a.split("=", 1)[0].lstrip("+") == "resume" for a in argv):
         return
@@ -1334,23 +1341,32 @@ def check_sweep(argv: list[str]) -> None:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf, open_dict
 
+    if len(points) > 32:
+        print(f"checking the sweep's {len(points)} points before its first job", flush=True)
     bad = []
-    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "configs"), version_base=None):
-        for i, point in enumerate(points):
-            try:
-                composed = compose("config", overrides=point, return_hydra_config=True)
-                with open_dict(composed):  # what `${hydra:job.num}` (a per-job run_dir, say) reads
-                    composed.hydra.job.num, composed.hydra.job.id = i, str(i)
-                HydraConfig.instance().set_config(composed)
-                cfg = OmegaConf.to_container(composed, resolve=True)
+    try:
+        with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "configs"), version_base=None):
+            for i, point in enumerate(points):
+                try:
+                    composed = compose("config", overrides=point, return_hydra_config=True)
+                    with open_dict(composed):  # what `${hydra:job.num}` (a per-job run_dir, say) reads
+                        composed.hydra.job.num, composed.hydra.job.id = i, str(i)
+                    HydraConfig.instance().set_config(composed)
+                    cfg = OmegaConf.to_container(composed, resolve=True)
+                except Exception:  # noqa: BLE001 - composing is Hydra's to report, in the job
+                    continue
                 cfg.pop("hydra", None)
-                check_run_settings(cfg, notes=False)
-                loop_configs(cfg)
-            except Exception as err:  # noqa: BLE001 - each point's own error, named below
-                bad.append(f"  job {i} ({' '.join(point)}): {type(err).__name__}: {err}")
+                try:
+                    check_run_settings(cfg, notes=False)
+                    loop_configs(cfg)
+                except Exception as err:  # noqa: BLE001 - each point's own error, named below
+                    bad.append(f"  job {i} ({' '.join(point)}): {type(err).__name__}: {err}")
+    finally:
+        HydraConfig.instance().cfg = None  # Hydra's own run sets it again; in-process callers get it as it was
     if bad:
+        shown = bad[:20] + ([f"  ... and {len(bad) - 20} more"] if len(bad) > 20 else [])
         raise SystemExit(f"the sweep has {len(bad)} invalid point(s) of {len(points)}; no job was run:\n"
-                         + "\n".join(bad))
+                         + "\n".join(shown))
 
 
 def _resume_override(arg: str) -> str:
