@@ -452,26 +452,41 @@ def test_a_nan_reward_in_the_warm_up_stops_the_run_naming_its_step(tmp_path, mon
     assert int(good.buffer.size) == 128 and np.isfinite(np.asarray(good.buffer.data)).all()
 
 
-def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, monkeypatch):
-    """Ctrl-C between logging points, after a reward went NaN: the interrupt's checkpoint would store it, so the
-    run stops on the NaN instead and the last periodic checkpoint stays the good one."""
+def _wrap_trainer(monkeypatch, **wrappers) -> None:
+    """The next runs' trainers with methods wrapped: wrappers[name](real_method, n, *args), n counting that
+    trainer's calls from 1 (a fault, an interrupt or a poisoned state injected at a chosen call)."""
     import tqc_jax.run as run_module
 
     real = run_module.compile_concurrently
 
-    def interrupted_at_call_7(*args, **kwargs):  # 32 env steps a call: the NaN at 160 (call 5), Ctrl-C at 224
+    def wrapped_trainer(*args, **kwargs):
         trainer = real(*args, **kwargs)
-        calls = {"n": 0}
+        calls = dict.fromkeys(wrappers, 0)
 
-        def iteration(state):
-            calls["n"] += 1
-            if calls["n"] == 7:
-                raise KeyboardInterrupt
-            return trainer.iteration(state)
+        def wrap(name):
+            method = getattr(trainer, name)
 
-        return trainer._replace(iteration=iteration)
+            def call(*a):
+                calls[name] += 1
+                return wrappers[name](method, calls[name], *a)
 
-    monkeypatch.setattr(run_module, "compile_concurrently", interrupted_at_call_7)
+            return call
+
+        return trainer._replace(**{name: wrap(name) for name in wrappers})
+
+    monkeypatch.setattr(run_module, "compile_concurrently", wrapped_trainer)
+
+
+def test_an_interrupt_after_a_nan_reward_writes_no_checkpoint_of_it(tmp_path, monkeypatch):
+    """Ctrl-C between logging points, after a reward went NaN: the interrupt's checkpoint would store it, so the
+    run stops on the NaN instead and the last periodic checkpoint stays the good one."""
+
+    def interrupted_at_call_7(iteration, n, state):  # 32 env steps a call: the NaN at 160 (call 5), Ctrl-C at 224
+        if n == 7:
+            raise KeyboardInterrupt
+        return iteration(state)
+
+    _wrap_trainer(monkeypatch, iteration=interrupted_at_call_7)
     cfg = _faulty_env_cfg(tmp_path, monkeypatch, NaNRewardPendulum)
     with pytest.raises(NonFiniteError, match=r"non-finite reward at env step 160;"):
         run(cfg)
@@ -509,23 +524,15 @@ def test_nan_parameters_from_a_rows_last_update_are_never_checkpointed(tmp_path,
     """A row's losses are from before each update's step, so a NaN gradient in the last update before a
     checkpoint shows in no loss: the parameters themselves are checked there (simulated: the iteration that
     ends at env step 512 hands back NaN actor parameters and its finite metrics)."""
-    import tqc_jax.run as run_module
 
-    real = run_module.compile_concurrently
+    def poisoned_at_512(iteration, n, state):
+        state, metrics = iteration(state)
+        if int(state.env_steps) == 512:
+            actor = jax.tree.map(lambda x: x * jnp.nan, state.agent.actor_params)
+            state = state._replace(agent=state.agent._replace(actor_params=actor))
+        return state, metrics
 
-    def poisoned_at_512(*args, **kwargs):
-        trainer = real(*args, **kwargs)
-
-        def iteration(state):
-            state, metrics = trainer.iteration(state)
-            if int(state.env_steps) == 512:
-                actor = jax.tree.map(lambda x: x * jnp.nan, state.agent.actor_params)
-                state = state._replace(agent=state.agent._replace(actor_params=actor))
-            return state, metrics
-
-        return trainer._replace(iteration=iteration)
-
-    monkeypatch.setattr(run_module, "compile_concurrently", poisoned_at_512)
+    _wrap_trainer(monkeypatch, iteration=poisoned_at_512)
     with pytest.raises(NonFiniteError, match=r"non-finite parameter or normaliser value at env step 512 "):
         run(tiny_cfg(tmp_path / "p", "checkpoint_every=256", "eval_every=256", "keep_checkpoints=1"))
     assert [s for s, _ in checkpoint.steps(tmp_path / "p" / "checkpoints")] == [256]
@@ -535,23 +542,13 @@ def test_nan_parameters_from_a_rows_last_update_are_never_checkpointed(tmp_path,
 def test_a_failed_final_evaluation_does_not_cost_the_final_checkpoint(tmp_path, monkeypatch):
     """The run's last evaluation runs out of memory (simulated): the error reaches the user, and the training
     state, whole and finite, is checkpointed at the end as it would have been."""
-    import tqc_jax.run as run_module
 
-    real = run_module.compile_concurrently
+    def failing_last_eval(evaluate, n, *args):
+        if n == 2:  # evaluations at 512 and 1024
+            raise MemoryError("RESOURCE_EXHAUSTED: simulated out of memory in the evaluation")
+        return evaluate(*args)
 
-    def failing_last_eval(*args, **kwargs):
-        trainer = real(*args, **kwargs)
-        calls = {"n": 0}
-
-        def evaluate(*a):
-            calls["n"] += 1
-            if calls["n"] == 2:  # evaluations at 512 and 1024
-                raise MemoryError("RESOURCE_EXHAUSTED: simulated out of memory in the evaluation")
-            return trainer.evaluate(*a)
-
-        return trainer._replace(evaluate=evaluate)
-
-    monkeypatch.setattr(run_module, "compile_concurrently", failing_last_eval)
+    _wrap_trainer(monkeypatch, evaluate=failing_last_eval)
     with pytest.raises(MemoryError, match="simulated out of memory"):
         run(tiny_cfg(tmp_path / "e"))
     assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [512, 1024]
@@ -1174,21 +1171,12 @@ def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch)
     own error stands."""
     import tqc_jax.run as run_module
 
-    real = run_module.compile_concurrently
+    def failing_at_call_12(iteration, n, state):
+        if n == 12:
+            raise RuntimeError("a fault in iteration 12")
+        return iteration(state)
 
-    def failing_at_call_12(*args, **kwargs):
-        trainer = real(*args, **kwargs)
-        calls = {"n": 0}
-
-        def iteration(state):
-            calls["n"] += 1
-            if calls["n"] == 12:
-                raise RuntimeError("a fault in iteration 12")
-            return trainer.iteration(state)
-
-        return trainer._replace(iteration=iteration)
-
-    monkeypatch.setattr(run_module, "compile_concurrently", failing_at_call_12)
+    _wrap_trainer(monkeypatch, iteration=failing_at_call_12)
     with pytest.raises(RuntimeError, match="a fault in iteration 12"):
         run(tiny_cfg(tmp_path / "f", "eval_every=256", "progress=false"))
     assert (tmp_path / "f" / "learning_curve.png").stat().st_size > 0
@@ -1220,24 +1208,14 @@ def test_a_second_signal_inside_an_iteration_exits_as_an_interrupt_with_the_chec
                                                                                                 capsys):
     """The iteration had taken (donated) the state when the signal came: nothing of it can be read or saved, and
     the run says so and ends as an interrupt (exit 130 from the CLI), not with "Array has been deleted"."""
-    import tqc_jax.run as run_module
 
-    real = run_module.compile_concurrently
+    def interrupted_inside(iteration, n, state):
+        out = iteration(state)  # donates `state`
+        if n == 20:
+            raise KeyboardInterrupt
+        return out
 
-    def interrupted_inside(*args, **kwargs):
-        trainer = real(*args, **kwargs)
-        calls = {"n": 0}
-
-        def iteration(state):
-            calls["n"] += 1
-            out = trainer.iteration(state)  # donates `state`
-            if calls["n"] == 20:
-                raise KeyboardInterrupt
-            return out
-
-        return trainer._replace(iteration=iteration)
-
-    monkeypatch.setattr(run_module, "compile_concurrently", interrupted_inside)
+    _wrap_trainer(monkeypatch, iteration=interrupted_inside)
     with pytest.raises(KeyboardInterrupt):
         run(tiny_cfg(tmp_path / "s", "checkpoint_every=256", "eval_every=256"))
     assert "interrupted inside an iteration (a second signal)" in capsys.readouterr().out

@@ -761,11 +761,21 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         for r in csv.DictReader(episodes_path.open()):
             add_return(int(r["seed"]) - hc.seed if lanes > 1 else 0, float(r["return"]))
 
-    if resumed_at is not None and (hc.max_episodes is not None or hc.solved_return is not None) and all(
-            (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s] for s in range(lanes)):
+    def lanes_done(rule) -> bool:
+        return all(rule(s) for s in range(lanes))
+
+    def lane_stopped(s: int) -> bool:
+        """Lane s has met a stop rule: max_episodes, or solved_return at some episode so far (lanes that met it
+        train on, vmapped with the rest, until every lane has)."""
+        return (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s]
+
+    def stop_rule() -> bool:
+        return (hc.max_episodes is not None or hc.solved_return is not None) and lanes_done(lane_stopped)
+
+    if resumed_at is not None and stop_rule():  # it ended on its stop rule: before anything is written
         print(f"resume: the run is complete (it stopped on its stop rule at env step {env_steps:,}: max_episodes="
               f"{hc.max_episodes}, solved_return={hc.solved_return}); raise max_episodes or solved_return to train "
-              f"on", flush=True)  # the stop rule's own test (lane_stopped, below), before anything is written
+              f"on", flush=True)
         for e in (env, eval_env):
             try:
                 e.close()
@@ -847,9 +857,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                     jnp.asarray(updates, jnp.int32), counters(lane_episodes),
                                     jnp.asarray(credit, jnp.float32))
 
-    def lanes_done(rule) -> bool:
-        return all(rule(s) for s in range(lanes))
-
     import os
     import threading
 
@@ -906,14 +913,6 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                                         "return_mean_last_10": float(np.mean(recent[s])) if len(recent[s]) == 10 else "",
                                         "wall_s": time.time() - t0})
         obs = step["next_obs"]
-
-    def lane_stopped(s: int) -> bool:
-        """Lane s has met a stop rule: max_episodes, or solved_return at some episode so far (lanes that met it
-        train on, vmapped with the rest, until every lane has)."""
-        return (hc.max_episodes is not None and lane_episodes[s] >= hc.max_episodes) or solved[s]
-
-    def stop_rule() -> bool:
-        return (hc.max_episodes is not None or hc.solved_return is not None) and lanes_done(lane_stopped)
 
     def log_due(stop: bool) -> bool:
         return env_steps >= next_eval or env_steps >= next_checkpoint or env_steps >= hc.total_env_steps or stop

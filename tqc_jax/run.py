@@ -500,7 +500,7 @@ def run(cfg: Any, name: str | None = None) -> Path:
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
-        if any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array)):
+        if _donated(state):
             found = checkpoint.latest(run_dir / "checkpoints")  # a second signal, inside the iteration that took
             _say(f"interrupted inside an iteration (a second signal): the state was handed to it, so nothing is "
                  f"saved; the last checkpoint is {found[1] if found else 'none'}; continue with resume={run_dir}")
@@ -848,6 +848,11 @@ def _say(message: str) -> None:
         pass
 
 
+def _donated(state: Any) -> bool:
+    """Whether a jitted call that donated `state` has taken its arrays (a second signal arrived inside it)."""
+    return any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array))
+
+
 def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict, normaliser: bool = True) -> None:
     """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
     second, immediate interrupt can fall inside a call that donated the state; then the last
@@ -855,7 +860,7 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
     since the last logging point is not saved: the last good checkpoint stays the latest."""
     try:
         step, state = current()
-        if any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array)):
+        if _donated(state):
             found = checkpoint.latest(run_dir / "checkpoints")  # a second signal inside the step that took it
             _say(f"interrupted inside a step (a second signal): the state was handed to it, so nothing is saved; "
                  f"the last checkpoint is {found[1] if found else 'none'}; continue with resume={run_dir}")
