@@ -1064,7 +1064,7 @@ def test_warm_up_actions_are_uniform_whatever_the_policy_and_come_while_the_loop
 @pytest.mark.parametrize("n", [2, 3])
 def test_host_n_step_transitions_match_a_numpy_reference_and_skip_reset_steps(n):
     """NStepPacker on the scripted env (episodes alternately terminate at t = 3 and hit the 5-step time limit;
-    reward 1 a step): after the first n − 1 vector steps (their one-step transitions), each env's stored row
+    reward 1 a step): after the first n − 1 vector steps (the window filling: no row kept), each env's row
     is the n-step transition that starts n − 1 steps earlier, re-derived in NumPy from the one-step rows;
     a start on a next-step auto-reset step stores nothing, and no sum crosses an episode's end."""
     from tqc_jax.host_loop import NStepPacker
@@ -1083,7 +1083,8 @@ def test_host_n_step_transitions_match_a_numpy_reference_and_skip_reset_steps(n)
         multi.append(packer.fill(packed, obs, action, step, 1.0).copy())
         obs = step["next_obs"]
     one_step, multi = np.array(one_step), np.array(multi)  # (steps, envs, 11)
-    np.testing.assert_array_equal(multi[: n - 1], one_step[: n - 1])  # the window filling: one-step rows
+    assert (multi[: n - 1, :, -1] == 0).all() and (one_step[: n - 1, :, -1] == 1).all()  # the filling keeps none
+    assert [packer.complete] == [True]
     checked = 0
     for e in range(envs_n):
         for s in range(0, steps - n + 1):
@@ -1115,6 +1116,17 @@ def test_a_host_run_with_n_step_learns_its_schedule(tmp_path):
                        "batch_size=16", "eval_every=200", "checkpoint_every=200"))
     last = list(csv.DictReader((run_dir / "metrics.csv").open()))[-1]
     assert int(last["env_steps"]) == 200 and int(last["updates"]) > 0 and last["critic_loss"] not in ("", None)
+
+
+def test_a_host_n_step_run_learns_from_its_first_stored_rows_not_before(tmp_path):
+    """TQC+'s gate (learning_starts=null: learn once the env steps reach one batch) with n_step=3 and a batch of
+    2: two env steps reach it at the first vector step, but the window's two filling steps store nothing, so
+    the first update waits for the third vector step, the first that stores rows (its samples would be NaN)."""
+    run_dir = run(_cfg(tmp_path, "gate", "n_step=3", "learning_starts=null", "batch_size=2", "warmup_steps=0",
+                       "total_env_steps=12", "eval_every=2", "checkpoint_every=12"))
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    updates = {int(r["env_steps"]): int(r["updates"]) for r in rows}
+    assert updates[2] == updates[4] == 0 < updates[6] < updates[12]
 
 
 def test_host_n_step_uses_each_lanes_own_gamma(tmp_path, monkeypatch):

@@ -402,7 +402,8 @@ def test_n_step_transitions_match_a_numpy_reference_across_terminations_and_time
     """With n_step = n the buffer holds, from the run's n-th vector step on, the n-step transition of each env
     starting n − 1 steps earlier (its rows: a NumPy re-derivation from the same run's one-step transitions),
     which stops at terminations (no bootstrap) and time limits (bootstrap from the final obs); the first
-    n − 1 vector steps store their one-step transitions. Same seed and random actions: same trajectories."""
+    n − 1 vector steps store nothing, so each start is stored once and the normaliser counts each obs once.
+    Same seed and random actions: same trajectories."""
     gamma = 0.9
     small = TQCConfig(n_critics=2, n_quantiles=10, critic_hidden=(32, 32), actor_hidden=(32, 32), gamma=gamma)
 
@@ -417,22 +418,38 @@ def test_n_step_transitions_match_a_numpy_reference_across_terminations_and_time
         for _ in range(6):
             state, _ = trainer.iteration(state)
         size = int(state.buffer.size)
+        assert float(state.obs_stats.count) == size  # the normaliser saw the stored starts, each once
         return {k: np.asarray(getattr(buffer.view(state.buffer), k))[:size]
                 for k in ("obs", "action", "reward", "discount", "next_obs")}
 
     one, multi = collect(1), collect(n)
-    num_envs = 4
-    np.testing.assert_array_equal(multi["obs"][: (n - 1) * num_envs], one["obs"][: (n - 1) * num_envs])
-    for k in one:  # the filling steps: their one-step transitions
-        np.testing.assert_allclose(multi[k][: (n - 1) * num_envs], one[k][: (n - 1) * num_envs], rtol=1e-6)
+    num_envs, steps = 4, 6 * 5
+    assert len(one["reward"]) == steps * num_envs
+    assert len(multi["reward"]) == (steps - (n - 1)) * num_envs  # every start but the last n − 1 steps', once
     ref = _reference_n_step(one, num_envs, n, gamma)
-    rows = slice((n - 1) * num_envs, (n - 1) * num_envs + len(ref["reward"]))
+    rows = slice(0, len(ref["reward"]))
     for k, v in ref.items():
         np.testing.assert_allclose(multi[k][rows], v.reshape(multi[k][rows].shape), rtol=1e-5, err_msg=k)
     # the run covers every case: sums cut by a termination (discount 0), cut short by a time limit (bootstrapped
     # after k < n steps: γ^(k−1) > γ^(n−1)) and full n-step ones (γ^(n−1))
     d = ref["discount"]
     assert (d == 0).any() and np.isclose(d, gamma ** (n - 1)).any() and (d > gamma ** (n - 1) + 1e-6).any()
+
+
+def test_n_step_learning_waits_for_its_first_stored_rows():
+    """learning_starts=0 with n_step=3 and one vector step an iteration: the first two iterations store
+    nothing (the window fills), so they must not learn from the empty buffer (its samples are NaN); the third
+    stores its first rows and learns, and the learner stays finite."""
+    cfg, trainer = scripted_trainer(n_step=3, unroll_length=1, updates_per_step=1, learning_starts=0)
+    state = trainer.init(jax.random.key(0))
+    learning, sizes = [], []
+    for _ in range(4):
+        state, metrics = trainer.iteration(state)
+        learning.append(bool(metrics["learning"]))
+        sizes.append(int(state.buffer.size))
+    assert sizes == [0, 0, 4, 8] and learning == [False, False, True, True]
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.agent.critic_params))
+    assert int(state.agent.step) == 2 * cfg.updates_per_iteration
 
 
 def test_n_step_is_checked():

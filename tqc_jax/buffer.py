@@ -102,9 +102,14 @@ def add_rows(state: BufferState, rows: jax.Array, mask: jax.Array | None = None)
             raise ValueError(f"mask has shape {tuple(np.shape(mask))}; it needs one flag per row: ({n},)")
         mask = jnp.asarray(mask).astype(bool)
         count = jnp.sum(mask, dtype=jnp.int32)
-        index = jnp.where(mask, (state.ptr + jnp.cumsum(mask, dtype=jnp.int32) - 1) % capacity, capacity)
+        # a masked-out row goes to capacity + i, out of bounds and dropped: every index stays unique (the kept
+        # ones are at most n <= capacity rows from ptr on), so XLA may scatter without atomics, as `add`'s
+        # unmasked write does; where capacity + n would pass int32, all go to capacity (not unique)
+        unique = capacity + n < 2**31
+        dropped = capacity + jnp.arange(n, dtype=jnp.int32) if unique else capacity
+        index = jnp.where(mask, (state.ptr + jnp.cumsum(mask, dtype=jnp.int32) - 1) % capacity, dropped)
         return state.replace(
-            data=state.data.at[index].set(rows, mode="drop"),
+            data=state.data.at[index].set(rows, mode="drop", unique_indices=unique),
             ptr=((state.ptr + count) % capacity).astype(jnp.int32),
             size=jnp.minimum(state.size + count, capacity).astype(jnp.int32),
         )

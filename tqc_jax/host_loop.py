@@ -57,7 +57,7 @@ from tqc_jax import buffer
 from tqc_jax.agent import Agent, AgentState, Transition, mean_metrics
 from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
-from tqc_jax.train import RunningStats, n_step_sums
+from tqc_jax.train import RunningStats, masked_stats_update, n_step_sums
 
 
 @dataclasses.dataclass(frozen=True)
@@ -306,20 +306,6 @@ def stack_metrics(metrics: dict) -> tuple[tuple[tuple[str, tuple[int, ...]], ...
     layout = tuple((name, tuple(jnp.shape(metrics[name]))) for name in sorted(metrics))
     values = jnp.concatenate([jnp.ravel(jnp.asarray(metrics[name], jnp.float32)) for name, _ in layout])
     return layout, values
-
-
-def masked_stats_update(stats: RunningStats, x: jax.Array, mask: jax.Array) -> RunningStats:
-    """`RunningStats.update` over the rows of x where mask is true (no-op when none is)."""
-    w = mask.astype(jnp.float32)[:, None]
-    n = jnp.sum(w)
-    mean = jnp.sum(x * w, 0) / jnp.maximum(n, 1.0)
-    var = jnp.sum((x - mean) ** 2 * w, 0) / jnp.maximum(n, 1.0)
-    total = stats.count + n
-    delta = mean - stats.mean
-    new_mean = stats.mean + delta * n / jnp.maximum(total, 1.0)
-    m2 = stats.var * stats.count + var * n + delta**2 * stats.count * n / jnp.maximum(total, 1.0)
-    updated = RunningStats(total, new_mean, m2 / jnp.maximum(total, 1.0))
-    return jax.tree.map(lambda a, b: jnp.where(n > 0, a, b), updated, stats)
 
 
 def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostConfig) -> HostTrainer:
@@ -616,13 +602,13 @@ class NStepPacker:
     steps left out). Each vector step writes, per env, the transition that
     starts n − 1 vector steps earlier, kept where that start was a real transition (not a next-step
     auto-reset step, which never lies inside a counted sum: it only follows an ended step). The run's
-    first n − 1 vector steps write their one-step transitions, so those n − 1 starts per env are stored
-    twice, once with the one-step and once with the n-step target (as on device; (n − 1) × num_envs rows at
-    the run's start and at each resume, left so that every vector step stores its rows). A resume starts a
-    fresh window, as the host simulators restart their episodes anyway."""
+    first n − 1 vector steps (the window filling) keep no row, so each start is stored once, with its n-step
+    target, as on device (until session 31 they stored their one-step transitions, and those starts were
+    stored twice). A resume starts a fresh window, as the host simulators restart their episodes anyway.
+    `complete`: whether the last `fill` kept rows of n-step transitions (false while the window fills)."""
 
     def __init__(self, n: int, num_rows: int, obs_size: int, action_size: int, gamma: np.ndarray):
-        self.n, self.filled = n, 0
+        self.n, self.filled, self.complete = n, 0, False
         self.gamma = np.broadcast_to(np.asarray(gamma, np.float64), (num_rows,))  # one per env row
         m = n - 1
         self.obs, self.next_obs = np.zeros((m, num_rows, obs_size)), np.zeros((m, num_rows, obs_size))
@@ -632,15 +618,16 @@ class NStepPacker:
     def fill(self, packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
              reward_scale: float) -> np.ndarray:
         """`fill_packed` with the n-step transitions: the vector step's single host→device array."""
-        if self.filled < self.n - 1:
-            fill_packed(packed, obs, action, step, reward_scale)
+        self.complete = self.filled >= self.n - 1
+        if not self.complete:  # the window fills: no transition is complete, no row is kept
+            packed[:] = 0.0
         now = (obs, action, step["reward"] * reward_scale, step["terminated"].astype(np.float64),
                (step["terminated"] | step["truncated"]).astype(np.float64), step["next_obs"],
                step["valid"].astype(np.float64))
         seq = [np.concatenate([w, np.asarray(x, np.float64)[None]]) for w, x in
                zip((self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid), now)]
         s_obs, s_action, s_reward, s_term, s_end, s_next, s_valid = seq  # (n, num_rows, ...)
-        if self.filled >= self.n - 1:
+        if self.complete:
             reward, discount, next_obs = n_step_sums(np, self.gamma, s_reward, s_term, s_end, s_next)
             o, a = s_obs.shape[2], s_action.shape[2]
             packed[:, :o] = s_obs[0]
@@ -890,7 +877,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
         batch_size = hc.batch_size_at(updates)
         ready = ((env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)) \
-            and env_steps >= refilled_at
+            and env_steps >= refilled_at and (nstep is None or nstep.complete)  # n-step: once rows are stored
         if ready:
             credit += hc.utd * stored
         learn_now = ready and credit >= hc.updates_per_call
@@ -1045,7 +1032,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             return noop_rows, noop_flags
 
     def chunk_fits() -> bool:
-        """Whether learning has started and a whole chunk runs before the next metrics row, checkpoint, end
+        """Whether learning has started (n-step: the window is full) and a whole chunk runs before the next metrics row, checkpoint, end
         of the run or batch-size change can fall due. A chunk cut short still runs its remaining steps as no-ops, updates computed
         and dropped (the program's length is fixed), so a chunk that would be cut is run step by step
         instead: the same steps and results, no update wasted. A vector step stores at most `num_envs`
@@ -1056,7 +1043,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         # before learning starts (and while a resume refills the buffer) no step keeps its updates: step by
         # step runs the store-only program there, where a chunk would compute every step's updates and drop them
         gate = learning_starts if learning_starts is not None else hc.batch_size_at(updates)
-        return (env_steps >= max(gate, refilled_at) and gap > (k_steps - 1) * n_envs
+        return (env_steps >= max(gate, refilled_at) and (nstep is None or nstep.filled >= nstep.n - 1)
+                and gap > (k_steps - 1) * n_envs
                 and hc.batch_size_at(updates + k_steps * hc.updates_per_call) == hc.batch_size_at(updates))
 
     def one_step() -> tuple[Any, bool]:

@@ -128,6 +128,20 @@ class RunningStats(NamedTuple):
         return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
 
 
+def masked_stats_update(stats: RunningStats, x: jax.Array, mask: jax.Array) -> RunningStats:
+    """`RunningStats.update` over the rows of x where mask is true (no-op when none is)."""
+    w = mask.astype(jnp.float32)[:, None]
+    n = jnp.sum(w)
+    mean = jnp.sum(x * w, 0) / jnp.maximum(n, 1.0)
+    var = jnp.sum((x - mean) ** 2 * w, 0) / jnp.maximum(n, 1.0)
+    total = stats.count + n
+    delta = mean - stats.mean
+    new_mean = stats.mean + delta * n / jnp.maximum(total, 1.0)
+    m2 = stats.var * stats.count + var * n + delta**2 * stats.count * n / jnp.maximum(total, 1.0)
+    updated = RunningStats(total, new_mean, m2 / jnp.maximum(total, 1.0))
+    return jax.tree.map(lambda a, b: jnp.where(n > 0, a, b), updated, stats)
+
+
 class NStepWindow(NamedTuple):
     """The last n − 1 one-step transitions of every env, oldest first (each (n − 1, num_envs, ...)), and how
     many of them are real: the n-step transition that starts at the oldest is complete one step later."""
@@ -171,27 +185,26 @@ def n_step_sums(xp: Any, gamma: Any, reward: Any, terminated: Any, ended: Any, n
 
 
 def n_step_transition(window: NStepWindow, step: Transition, terminated: jax.Array, ended: jax.Array,
-                      gamma: jax.Array) -> tuple[Transition, NStepWindow]:
-    """The n-step transition that starts at the window's oldest step, now that `step` (the newest one-step
-    transition, its `terminated` and `ended` flags) completes it, and the window moved on by one step.
+                      gamma: jax.Array) -> tuple[Transition, jax.Array, NStepWindow]:
+    """(the n-step transition that starts at the window's oldest step, now that `step` (the newest one-step
+    transition, its `terminated` and `ended` flags) completes it; whether it is one; the window moved on by
+    one step).
 
     The sums are `n_step_sums`'. As in the usual n-step SAC, the entropy bonuses of the intermediate steps are
     left out: the target's α log π is the bootstrap step's only. While the window is still filling (the run's
-    first n − 1 vector steps), the one-step transition of `step` itself is stored instead: every stored
-    transition is a real one, and those n − 1 starts per env are stored again with their n-step targets once
-    the window is full ((n − 1) × num_envs rows of a run, so that each iteration writes a fixed number)."""
+    first n − 1 vector steps) no transition is complete: the flag is false and the buffer writes nothing for
+    that step (a masked add), so each start is stored once, with its n-step target, when the window is full
+    (until session 31 those steps stored their one-step transitions, and the n − 1 starts per env were
+    stored twice)."""
     seq = jax.tree.map(lambda w, x: jnp.concatenate([w, x[None]]), (window.obs, window.action, window.reward,
                        window.terminated, window.ended, window.next_obs),
                        (step.obs, step.action, step.reward, terminated, ended, step.next_obs))
     obs, action, reward, term, end, next_obs = seq  # (n, num_envs, ...)
     n_reward, n_discount, n_next_obs = n_step_sums(jnp, gamma, reward, term, end, next_obs)
     full = window.filled >= reward.shape[0] - 1
-    out = Transition(obs=jnp.where(full, obs[0], step.obs), action=jnp.where(full, action[0], step.action),
-                     reward=jnp.where(full, n_reward, step.reward),
-                     discount=jnp.where(full, n_discount, step.discount),
-                     next_obs=jnp.where(full, n_next_obs, step.next_obs))
+    out = Transition(obs=obs[0], action=action[0], reward=n_reward, discount=n_discount, next_obs=n_next_obs)
     moved = NStepWindow(*(x[1:] for x in seq), filled=jnp.minimum(window.filled + 1, reward.shape[0] - 1))
-    return out, moved
+    return out, full, moved
 
 
 class Trainer(NamedTuple):
@@ -270,6 +283,7 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
                                ~(jnp.all(jnp.isfinite(next_env_state.obs))
                                  & jnp.all(jnp.isfinite(next_env_state.info["final_obs"])))])
         finished = (jnp.sum(done), jnp.sum(episode_return * done), nonfinite)
+        complete = jnp.ones((), bool)  # the transition is stored (n-step: only once its window is full)
         new_state = state._replace(
             env_state=next_env_state,
             episode_return=episode_return * (1.0 - done),
@@ -277,10 +291,10 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             key=key,
         )
         if cfg.n_step > 1:
-            transition, window = n_step_transition(state.nstep, transition, done * (1.0 - truncation), done,
-                                                   state.agent.hparams.gamma)
+            transition, complete, window = n_step_transition(state.nstep, transition, done * (1.0 - truncation),
+                                                             done, state.agent.hparams.gamma)
             new_state = new_state._replace(nstep=window)
-        return new_state, (transition, finished)
+        return new_state, (transition, complete, finished)
 
     def learn(state: TrainState) -> tuple[AgentState, dict]:
         key, sample_key = jax.random.split(state.key)
@@ -292,10 +306,15 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
 
     def collect_steps(state: TrainState):
         start = state.env_steps
-        state, (transitions, (n_done, return_sum, nonfinite)) = jax.lax.scan(env_step, state, None,
-                                                                             length=cfg.unroll_length)
+        state, (transitions, complete, (n_done, return_sum, nonfinite)) = jax.lax.scan(env_step, state, None,
+                                                                                       length=cfg.unroll_length)
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), transitions)  # (T·num_envs, ...)
-        state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
+        if cfg.n_step == 1:
+            state = state._replace(buffer=buffer.add(state.buffer, flat), obs_stats=state.obs_stats.update(flat.obs))
+        else:  # the window's filling steps (the run's first n − 1) store nothing; each obs is counted once
+            mask = jnp.repeat(complete, cfg.num_envs)  # (T·num_envs,), env-minor as `flat`
+            state = state._replace(buffer=buffer.add(state.buffer, flat, mask),
+                                   obs_stats=masked_stats_update(state.obs_stats, flat.obs, mask))
         # (reward, observation): the env step after the first vector step where one was non-finite, or -1
         step_after = start + (jnp.arange(cfg.unroll_length, dtype=start.dtype)[:, None] + 1) * cfg.num_envs
         first = jnp.min(jnp.where(nonfinite, step_after, jnp.iinfo(start.dtype).max), axis=0)
@@ -305,13 +324,15 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
     def learn_part(state: TrainState, n_done: jax.Array, return_sum: jax.Array,
                    nonfinite_at: jax.Array) -> tuple[TrainState, dict]:
         key, learn_key = jax.random.split(state.key)
-        learning = state.env_steps >= max(cfg.learning_starts, 1)
+        # (the buffer can still be empty there with n_step > 1, whose first n − 1 vector steps store nothing)
+        learning = (state.env_steps >= max(cfg.learning_starts, 1)) & (state.buffer.size > 0)
         # No lax.cond: the updates always run and a select keeps the old learner before learning starts.
         # XLA on a GPU runs a conditional by copying its predicate to the host and waiting for it mid-program,
         # which stops the host from queueing the next iteration's kernels while this one runs (a scan's
         # known trip count needs no such read). The price is the warm-up iterations' updates, computed and
-        # discarded: before `learning_starts` the buffer always holds this iteration's transitions (added
-        # above), so they are finite, and the select drops them whatever they are.
+        # discarded: before `learning_starts` the buffer holds this iteration's transitions (added above), so
+        # they are finite, except in an n-step run's first n − 1 vector steps, where it can be empty and its
+        # samples NaN; the select drops them whatever they are.
         new_agent, new_metrics = learn(state._replace(key=learn_key))
         agent_state = jax.tree.map(lambda new, old: jnp.where(learning, new, old), new_agent, state.agent)
         metrics = jax.tree.map(lambda m: jnp.where(learning, m, jnp.zeros_like(m)), new_metrics)
