@@ -305,6 +305,22 @@ def test_tqc_only_keys_under_sac_are_named_in_a_note(capsys):
         assert (expected in out) if expected else "algo=sac does not read" not in out
 
 
+def test_a_refused_setting_prints_its_message_without_a_traceback(tmp_path):
+    """One run refused at its checks (here the env's, made in `build`): the message alone on stderr and exit
+    status 1, not Hydra's "Error executing job" and a traceback; HYDRA_FULL_ERROR=1 still shows the traceback."""
+    import os
+
+    args = [sys.executable, "-m", "tqc_jax.run", "env.episode_length=0", f"run_dir={tmp_path / 'r'}", "progress=false"]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert result.stderr.startswith("Error: env.episode_length=0 is invalid: must be an integer >= 1"), result.stderr
+    assert "Traceback" not in result.stderr and "Error executing job" not in result.stderr
+    full = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=REPO,
+                          env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    assert full.returncode == 1 and "Traceback" in full.stderr and "ConfigError: env.episode_length=0" in full.stderr
+    assert not (tmp_path / "r").exists()
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)

@@ -9,6 +9,7 @@ checkpoint of a run.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -46,6 +47,22 @@ _TQC_ONLY = {"n_quantiles", "n_dropped_per_critic", "huber_kappa", "truncate_act
 
 class NonFiniteError(RuntimeError):
     """Training produced a NaN or inf; the message names the step and the quantity."""
+
+
+class ConfigError(ValueError):
+    """A run refused before it trains: a setting, the run directory or the checkpoint to resume (the message
+    names the field, its value and what is allowed). The CLI prints it without a traceback."""
+
+
+@contextlib.contextmanager
+def _refusals():
+    """A ValueError raised inside (a check of the run's settings) becomes a ConfigError with its message."""
+    try:
+        yield
+    except ConfigError:
+        raise
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
 
 
 def algorithm(cfg: dict) -> tuple[Any, Callable]:
@@ -380,25 +397,27 @@ def run(cfg: Any, name: str | None = None) -> Path:
     """
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
     cfg = _as_dict(cfg)
-    check_run_settings(cfg)
-    use_compilation_cache(cfg.get("compilation_cache"))
-    resume = cfg.get("resume")
-    run_dir = Path(resume or cfg.get("run_dir") or _new_run_dir(cfg, name))
-    made = None if resume or cfg.get("run_dir") else run_dir  # this run's own new (empty) directory
-    if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
-        raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
-                         f"resume={str(run_dir)} to continue it, or choose a new run_dir")
-    saved = None  # a resumed run's config.yaml, as a dict
-    if resume and (run_dir / "config.yaml").exists():  # a caller's own config as resume_config makes the CLI's:
-        from omegaconf import OmegaConf
+    with _refusals():  # the settings' checks (ValueError) raise ConfigError, from here to the checkpoint's
+        check_run_settings(cfg)
+        use_compilation_cache(cfg.get("compilation_cache"))
+        resume = cfg.get("resume")
+        run_dir = Path(resume or cfg.get("run_dir") or _new_run_dir(cfg, name))
+        made = None if resume or cfg.get("run_dir") else run_dir  # this run's own new (empty) directory
+        if not resume and any((run_dir / name).exists() for name in ("metrics.csv", "episodes.csv", "checkpoints")):
+            raise ValueError(f"run_dir={str(run_dir)!r} already holds a run (metrics or checkpoints): pass "
+                             f"resume={str(run_dir)} to continue it, or choose a new run_dir")
+        saved = None  # a resumed run's config.yaml, as a dict
+        if resume and (run_dir / "config.yaml").exists():  # a caller's own config as resume_config makes the CLI's:
+            from omegaconf import OmegaConf
 
-        saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
-        cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)  # the keys it leaves out are the run's
-        check_resume_settings(saved, cfg)
+            saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+            cfg = OmegaConf.to_container(OmegaConf.merge(saved, cfg), resolve=True)  # keys it leaves out: the run's
+            check_resume_settings(saved, cfg)
     trainer = env = None  # until built: nothing to close
     try:
-        trainer, train_cfg, env = build(cfg)
-        found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
+        with _refusals():
+            trainer, train_cfg, env = build(cfg)
+            found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
         if resume and found[0] >= train_cfg.total_env_steps:  # nothing left to train: nothing compiled or written
             print(f"resume={resume}: the run is complete (its checkpoint is at env step {found[0]:,}, total_env_steps="
                   f"{train_cfg.total_env_steps:,}); pass a larger total_env_steps to train on", flush=True)
@@ -416,7 +435,8 @@ def run(cfg: Any, name: str | None = None) -> Path:
         if resume:
             state = restore_state(found[1], state)
             if isinstance(train_cfg, HostConfig):
-                host_loop.check_state(trainer, env, state)  # before the config is recorded: a refusal changes nothing
+                with _refusals():  # before the config is recorded: a refusal changes nothing
+                    host_loop.check_state(trainer, env, state)
             _record_resume_config(run_dir, cfg, found[0], saved)
     except BaseException:  # a gymnasium run's simulators (processes where async) end with the refusal; from
         close_envs(trainer, env)  # host_loop.run on, its own `finally` closes them
@@ -1392,10 +1412,20 @@ def main() -> None:
                 version_base=None)
     def _main(cfg) -> None:
         from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
 
-        if cfg.get("resume"):
-            cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
-        run(cfg, _swept_settings(HydraConfig.get().overrides.task, swept))
+        try:
+            if cfg.get("resume"):
+                with _refusals():
+                    cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
+            run(cfg, _swept_settings(HydraConfig.get().overrides.task, swept))
+        except ConfigError as err:
+            # one run: the message alone, exit status 1. In a sweep Hydra reports each failed job and the other
+            # points still run (a SystemExit would end the sweep); HYDRA_FULL_ERROR=1 keeps the traceback
+            if HydraConfig.get().mode != RunMode.RUN or os.environ.get("HYDRA_FULL_ERROR") == "1":
+                raise
+            print(f"Error: {err}\n(HYDRA_FULL_ERROR=1 shows the traceback)", file=sys.stderr, flush=True)
+            raise SystemExit(1) from None
 
     if any(a.startswith("resume=") for a in sys.argv[1:]):
         sys.argv[1:] = [_resume_override(a) for a in sys.argv[1:]]
