@@ -1112,6 +1112,32 @@ def test_the_default_run_dir_names_env_algo_and_seed(tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == sorted([run_dir.name, first.name, second.name])
 
 
+def test_a_sweep_records_each_jobs_status_and_run_directory(tmp_path):
+    """-m: runs.csv in the sweep's directory (beside Hydra's multirun.yaml) gets one row per job at its end:
+    the job number, finished / refused, where it wrote, its overrides and the error. A refused job does not
+    stop the sweep: the next point still runs."""
+    small = [o for o in TINY if not o.startswith(("total_env_steps", "eval_every", "checkpoint_every"))]
+    result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "-m", *small, "total_env_steps=256",
+                             "eval_every=256", "checkpoint_every=256", "seed=0,1", "progress=false",
+                             f"run_dir={tmp_path}/" + "s${seed}", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+                            capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = list(csv.DictReader((tmp_path / "sweep" / "runs.csv").open()))
+    assert [(r["job"], r["status"], r["run_dir"], r["error"]) for r in rows] == [
+        ("0", "finished", f"{tmp_path}/s0", ""), ("1", "finished", f"{tmp_path}/s1", "")]
+    assert "seed=0" in rows[0]["overrides"].split() and "seed=1" in rows[1]["overrides"].split()
+    assert all((Path(r["run_dir"]) / "metrics.csv").exists() for r in rows)
+    assert (tmp_path / "sweep" / "multirun.yaml").exists()
+    refused = subprocess.run([sys.executable, "-m", "tqc_jax.run", "-m", f"resume={tmp_path}/none,{tmp_path}/s0",
+                              "total_env_steps=256", f"hydra.sweep.dir={tmp_path / 'sweep2'}"],
+                             capture_output=True, text=True, timeout=600, cwd=REPO)
+    assert refused.returncode != 0  # Hydra reports the failed job once the sweep is over
+    rows = list(csv.DictReader((tmp_path / "sweep2" / "runs.csv").open()))
+    assert [(r["job"], r["status"], r["run_dir"]) for r in rows] == [("0", "refused", ""),
+                                                                      ("1", "finished", f"{tmp_path}/s0")]
+    assert rows[0]["error"].startswith("ConfigError: resume=") and "no config.yaml there" in rows[0]["error"]
+
+
 def test_a_sweep_with_one_run_dir_for_all_its_jobs_is_refused_before_any_runs():
     from tqc_jax.run import _refuse_one_run_dir_for_a_sweep as refuse
 

@@ -386,9 +386,10 @@ def _check_built_run(cfg: dict, trainer: Any, train_cfg: Any, env: Any, run_dir:
     return found
 
 
-def run(cfg: Any, name: str | None = None) -> Path:
+def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | None = None) -> Path:
     """Train as `cfg` says; return the run directory. `name`: added to a default run directory's name (a sweep's
-    swept settings, say), as `runs/<env>_<algo>_s<seed>_<date-time>_<name>`.
+    swept settings, say), as `runs/<env>_<algo>_s<seed>_<date-time>_<name>`. `on_run_dir(run_dir)` is called
+    once the checks have passed and the run directory is known (a sweep's record of its jobs).
 
     Non-finite losses, rewards or observations are checked at every logging point (eval or checkpoint), before
     the checkpoint is written: the run stops with NonFiniteError and the last good checkpoint stays. A reward
@@ -418,6 +419,8 @@ def run(cfg: Any, name: str | None = None) -> Path:
         with _refusals():
             trainer, train_cfg, env = build(cfg)
             found = _check_built_run(cfg, trainer, train_cfg, env, run_dir)
+        if on_run_dir is not None:
+            on_run_dir(run_dir)
         if resume and found[0] >= train_cfg.total_env_steps:  # nothing left to train: nothing compiled or written
             print(f"resume={resume}: the run is complete (its checkpoint is at env step {found[0]:,}, total_env_steps="
                   f"{train_cfg.total_env_steps:,}); pass a larger total_env_steps to train on", flush=True)
@@ -1405,6 +1408,26 @@ def _resume_override(arg: str) -> str:
     return "++" + arg
 
 
+SWEEP_RECORD = "runs.csv"  # in a -m sweep's directory, beside Hydra's multirun.yaml: one row per job, at its end
+
+
+def _record_sweep_job(hydra_cfg: Any, status: str, started: list, error: str) -> None:
+    """Append a sweep job's row to `<sweep dir>/runs.csv`: job number, status (finished, refused, failed,
+    interrupted), its run directory (empty where it was refused before one was known), its overrides, the error."""
+    path = Path(hydra_cfg.sweep.dir) / SWEEP_RECORD
+    path.parent.mkdir(parents=True, exist_ok=True)
+    row = [hydra_cfg.job.num, status, str(started[0]) if started else "", " ".join(hydra_cfg.overrides.task),
+           error.splitlines()[0][:500] if error else ""]
+    try:
+        with path.open("a", newline="") as f:
+            writer = csv.writer(f)
+            if f.tell() == 0:
+                writer.writerow(["job", "status", "run_dir", "overrides", "error"])
+            writer.writerow(row)
+    except OSError as err:  # the record is a convenience: its failure never replaces the job's own result
+        print(f"warning: could not record sweep job {hydra_cfg.job.num} in {path}: {err}", file=sys.stderr, flush=True)
+
+
 def main() -> None:
     import hydra
 
@@ -1414,12 +1437,23 @@ def main() -> None:
         from hydra.core.hydra_config import HydraConfig
         from hydra.types import RunMode
 
+        hydra_cfg = HydraConfig.get()
+        record = (lambda *row: _record_sweep_job(hydra_cfg, *row)) if hydra_cfg.mode == RunMode.MULTIRUN else None
+        started = []  # the run directory, once known
         try:
             if cfg.get("resume"):
                 with _refusals():
-                    cfg = resume_config(cfg.resume, HydraConfig.get().overrides.task)
-            run(cfg, _swept_settings(HydraConfig.get().overrides.task, swept))
-        except ConfigError as err:
+                    cfg = resume_config(cfg.resume, hydra_cfg.overrides.task)
+            run(cfg, _swept_settings(hydra_cfg.overrides.task, swept), on_run_dir=started.append)
+            if record:
+                record("finished", started, "")
+        except BaseException as err:
+            if record:  # the sweep's record says what became of each job, and where it wrote
+                record("interrupted" if isinstance(err, KeyboardInterrupt) else
+                       "refused" if isinstance(err, ConfigError) else "failed", started,
+                       f"{type(err).__name__}: {err}")
+            if not isinstance(err, ConfigError):
+                raise
             # one run: the message alone, exit status 1. In a sweep Hydra reports each failed job and the other
             # points still run (a SystemExit would end the sweep); HYDRA_FULL_ERROR=1 keeps the traceback
             if HydraConfig.get().mode != RunMode.RUN or os.environ.get("HYDRA_FULL_ERROR") == "1":
