@@ -321,6 +321,28 @@ def test_a_refused_setting_prints_its_message_without_a_traceback(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_an_env_preset_run_under_another_algo_names_the_tuned_settings_it_keeps():
+    """algo=sac env=ant keeps the ant preset's (TQC-tuned) learning rates, LayerNorm critics and 3-step
+    returns: the note names each with algo=sac's own value, leaves out what the command line set back, and is
+    silent under algo=tqc and for a preset that sets only TQC's quantile keys."""
+    from hydra import compose, initialize_config_dir
+
+    from tqc_jax.run import _as_dict, preset_note
+
+    def note(*overrides):
+        with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+            cfg = compose("config", overrides=list(overrides), return_hydra_config=True)
+        return preset_note(cfg.hydra.runtime.choices, _as_dict(cfg))
+
+    assert note("algo=sac", "env=ant") == (
+        "note: env=ant's preset is tuned for algo=tqc, and this algo=sac run keeps its algo.actor_lr=0.0006 "
+        "(sac: 0.0003), algo.critic_lr=0.0006 (sac: 0.0003), algo.alpha_lr=0.0006 (sac: 0.0003), "
+        "algo.critic_layer_norm=True (sac: False), n_step=3 (sac: 1); override them for algo=sac's own")
+    kept = note("algo=sac", "env=ant", "algo.actor_lr=3e-4", "n_step=1", "algo.critic_layer_norm=false")
+    assert "actor_lr" not in kept and "n_step" not in kept and "layer_norm" not in kept and "critic_lr=0.0006" in kept
+    assert note("env=ant") is None and note("algo=sac", "env=halfcheetah") is None
+
+
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tqc_jax.run", "no_such_key=1", f"run_dir={tmp_path}"],
                             capture_output=True, text=True, timeout=300, cwd=REPO)

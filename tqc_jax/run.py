@@ -619,6 +619,32 @@ def check_run_settings(cfg: dict, notes: bool = True) -> None:
               "quantile critics, from the env preset or the command line)", flush=True)
 
 
+def preset_note(choices: Any, cfg: dict) -> str | None:
+    """The note for an env preset tuned for algo=tqc (the presets' `algo.*` keys) run under another algo: the
+    preset's settings that the run keeps and that differ from the chosen algo preset's own (`algo=sac env=ant`
+    keeps ant's LayerNorm critics, 6e-4 learning rates and 3-step returns), or None. `choices`: Hydra's
+    runtime choices (`env`, `algo`: the config group options picked)."""
+    from omegaconf import OmegaConf
+
+    env_choice, algo_choice = choices.get("env"), choices.get("algo")
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    env_file, algo_file = configs / "env" / f"{env_choice}.yaml", configs / "algo" / f"{algo_choice}.yaml"
+    if algo_choice in (None, "tqc") or not env_file.is_file() or not algo_file.is_file():
+        return None
+    preset = OmegaConf.to_container(OmegaConf.load(env_file), resolve=False)
+    own = OmegaConf.to_container(OmegaConf.load(algo_file), resolve=False)
+    root = OmegaConf.to_container(OmegaConf.load(configs / "config.yaml"), resolve=False)
+    kept = [(f"algo.{k}", v, own.get(k)) for k, v in (preset.get("algo") or {}).items()
+            if k not in _TQC_ONLY and k in own and own[k] != v and (cfg.get("algo") or {}).get(k) == v]
+    if preset.get("n_step", 1) != 1 and cfg.get("n_step") == preset["n_step"]:
+        kept.append(("n_step", preset["n_step"], own.get("n_step", root.get("n_step", 1))))
+    if not kept:
+        return None
+    return (f"note: env={env_choice}'s preset is tuned for algo=tqc, and this algo={algo_choice} run keeps its "
+            + ", ".join(f"{k}={v} ({algo_choice}: {d})" for k, v, d in kept)
+            + f"; override them for algo={algo_choice}'s own")
+
+
 @functools.cache
 def known_keys() -> frozenset[str]:
     """The top-level keys of configs/config.yaml (the only ones a run reads), and the env and algo groups."""
@@ -1444,6 +1470,8 @@ def main() -> None:
             if cfg.get("resume"):
                 with _refusals():
                     cfg = resume_config(cfg.resume, hydra_cfg.overrides.task)
+            elif note := preset_note(hydra_cfg.runtime.choices, _as_dict(cfg)):
+                print(note, flush=True)
             run(cfg, _swept_settings(hydra_cfg.overrides.task, swept), on_run_dir=started.append)
             if record:
                 record("finished", started, "")
