@@ -597,6 +597,20 @@ def test_env_seeds_share_no_stream_between_seeds_or_lanes():
     env.close()
 
 
+def test_standalone_evaluations_of_two_seeds_reset_no_env_alike(lanes_run, monkeypatch):
+    """`tqc_jax.evaluate` of a gym run with seed=0 and seed=1: each eval env is reset with its own SeedSequence
+    seed, and the two evaluations share none (one int per evaluation, spread as int + i by gymnasium, gave
+    seeds 0 and 1 all but one of their episodes' starts in common)."""
+    from tqc_jax import host_loop
+    from tqc_jax.evaluate import evaluate
+
+    seen, real = [], host_loop.evaluate
+    monkeypatch.setattr(host_loop, "evaluate", lambda *a: seen.append(a[-1]) or real(*a))
+    for seed in (0, 1):
+        evaluate(lanes_run[1][3], episodes=4, seed=seed)
+    assert [len(s) for s in seen] == [4, 4] and len(set(seen[0]) | set(seen[1])) == 8
+
+
 def test_loading_an_async_run_steps_its_evaluation_in_this_process(lanes_run, tmp_path, monkeypatch):
     """A run trained with async envs: load_policy's one env (made for the sizes) and an evaluation of more episodes
     than this process may use cores are sync vector envs, not a worker process per episode; the numbers are the

@@ -220,9 +220,11 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig,
     agent = make_agent(algo_cfg, eval_env.observation_size, eval_env.action_size)
     trainer = make_host_trainer(eval_env.observation_size, eval_env.action_size, agent, host_cfg)
 
-    def evaluate(agent_state, stats, key):
+    def evaluate(agent_state, stats, key):  # (`tqc_jax.evaluate`): one SeedSequence seed per eval env, as the
+        # loop's evaluations; one int would reset env i with int + i, so the keys of seeds 0 and 1 overlapped
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        return host_loop.evaluate(trainer, eval_env, agent_state, stats, seed)
+        return host_loop.evaluate(trainer, eval_env, agent_state, stats,
+                                  host_loop.reset_seeds(seed, 1, 0, eval_env.num_envs))
 
     return trainer._replace(evaluate=evaluate, eval_env=eval_env), host_cfg, env
 
