@@ -167,7 +167,8 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
         mine = own_stop(mine, task)  # lanes train on until every lane stops: count each as its own run would
         setting = settings[i // (len(seeds) // len(settings))] if settings else None
         results.append(dict(impl=f"tqc_jax {algo_name}", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
-                            setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:])))
+                            setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:]),
+                            extra=[x for x in extra if not x.startswith("lane_hparams=")]))  # `setting` has those
     return results
 
 
@@ -215,7 +216,11 @@ _RUN_WORDS = ("-m", "tqc_jax.run", "env=", "algo=", "seed=", "num_seeds=", "num_
 
 
 def recipe(result: dict) -> str:
-    """The overrides a run had beyond run_ours's own (its --extra): runs differing in them are not one group."""
+    """The overrides a run had beyond run_ours's own (its --extra): runs differing in them are not one group.
+    Results from before `extra` was recorded: the command's words, less run_ours's own (so an --extra of one of
+    those keys, max_episodes=200 say, was not told apart there)."""
+    if "extra" in result:
+        return " ".join(result["extra"])
     words = result.get("cmd", "").split()
     return " ".join(w for w in words[1:] if not w.startswith(_RUN_WORDS))
 
