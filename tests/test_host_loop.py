@@ -310,6 +310,9 @@ def test_a_failed_evaluation_does_not_cost_the_checkpoint_due(tmp_path, monkeypa
                  "checkpoint_every=100"))
     assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [100, 200]
     assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "policy")] == [200]
+    # the failed evaluation's row is written without it (a resume starts after its checkpoint: never again)
+    rows = list(csv.DictReader((tmp_path / "e" / "metrics.csv").open()))
+    assert [(r["env_steps"], r["eval_return_mean"] != "") for r in rows] == [("100", True), ("200", False)]
 
 
 def test_presets_async_vectorization_and_clear_errors():

@@ -586,11 +586,40 @@ def test_a_failed_final_evaluation_does_not_cost_the_final_checkpoint(tmp_path, 
             raise MemoryError("RESOURCE_EXHAUSTED: simulated out of memory in the evaluation")
         return evaluate(*args)
 
-    _wrap_trainer(monkeypatch, evaluate=failing_last_eval)
+    calls = []
+    _wrap_trainer(monkeypatch, evaluate=lambda evaluate, n, *args: calls.append(n) or failing_last_eval(evaluate, n,
+                                                                                                       *args))
     with pytest.raises(MemoryError, match="simulated out of memory"):
         run(tiny_cfg(tmp_path / "e"))
     assert [s for s, _ in checkpoint.steps(tmp_path / "e" / "checkpoints")] == [512, 1024]
     assert (tmp_path / "e" / "policy" / "step_1024").is_dir()
+    # its row is written without it, the failed evaluation is not run again on the way out, and the plot is drawn
+    rows = list(csv.DictReader((tmp_path / "e" / "metrics.csv").open()))
+    assert [(r["env_steps"], r["eval_return_mean"] != "") for r in rows] == [("512", True), ("1024", False)]
+    assert calls == [1, 2] and (tmp_path / "e" / "learning_curve.png").exists()
+
+
+def test_a_checkpoint_is_written_after_the_rows_up_to_its_step(tmp_path, monkeypatch):
+    """eval_device=cpu: a checkpoint's row waits for its background evaluation before the checkpoint is
+    written. A run killed after the checkpoint resumes after it, so rows only in memory then were lost."""
+    import time
+
+    import tqc_jax.run as run_module
+    from tqc_jax.train import BackgroundEvaluator
+
+    seen, real = [], run_module.save_state
+
+    def save_state(directory, step, *args, **kwargs):
+        path = tmp_path / "c" / "metrics.csv"
+        rows = list(csv.DictReader(path.open())) if path.exists() else []
+        seen.append((step, [(int(r["env_steps"]), r["eval_return_mean"] != "") for r in rows]))
+        return real(directory, step, *args, **kwargs)
+
+    monkeypatch.setattr(run_module, "save_state", save_state)
+    slow = BackgroundEvaluator._run  # each evaluation takes a while, as a real one does (seconds)
+    monkeypatch.setattr(BackgroundEvaluator, "_run", lambda self, args: time.sleep(0.3) or slow(self, args))
+    run(tiny_cfg(tmp_path / "c", "eval_device=cpu", "eval_every=256"))
+    assert seen == [(512, [(256, True), (512, True)]), (1024, [(256, True), (512, True), (768, True), (1024, True)])]
 
 
 def test_a_fixed_temperature_of_zero_is_no_fault_at_a_logging_point(tmp_path):
@@ -1605,6 +1634,61 @@ def test_a_failed_background_evaluation_stops_the_run_without_losing_a_row(tmp_p
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     assert [(r["env_steps"], r["critic_loss"]) for r in rows] == [("1", "0.5"), ("2", "0.25")]
     assert "eval_return_mean" not in rows[0] and writer.closed and ("critic_loss", 2) in writer.scalars
+    # where the failure comes out at a row that waits (a checkpoint's, the last): the later evaluations are
+    # waited for and written first, the last row's included
+    def first_fails(x):
+        if x == 0:
+            raise RuntimeError("eval env blew up")
+        return x
+
+    def evaluate_first_fails(w, stats, key):
+        return {"eval_return_mean": jax.pure_callback(first_fails, jax.ShapeDtypeStruct((), jnp.float32),
+                                                      w.sum() + stats)}
+
+    log = _MetricsLog(tmp_path / "m2.csv", None, BackgroundEvaluator(evaluate_first_fails, jax.devices("cpu")[0]))
+    log.add({"env_steps": 1}, (SimpleAgent(jnp.zeros(2)), jnp.float32(0), jax.random.key(0)))
+    with pytest.raises(RuntimeError, match="the evaluation at env step 1 failed"):
+        log.add({"env_steps": 2}, (SimpleAgent(jnp.ones(2)), jnp.float32(5), jax.random.key(0)), wait=True)
+    rows = list(csv.DictReader((tmp_path / "m2.csv").open()))
+    assert [(r["env_steps"], r["eval_return_mean"]) for r in rows] == [("1", ""), ("2", "7.0")]
+
+
+def test_a_second_signal_while_the_last_rows_are_written_keeps_them(tmp_path):
+    """On the way out the log waits for a running background evaluation; a second Ctrl-C there writes every
+    queued row without its evaluation, closes TensorBoard, then goes on as the interrupt."""
+    from concurrent.futures import Future
+
+    from tqc_jax.run import _MetricsLog
+
+    class Interrupted(Future):  # running (not cancellable); waiting for it is interrupted
+        def cancel(self):
+            return False
+
+        def result(self, timeout=None):
+            raise KeyboardInterrupt
+
+    class Writer:
+        closed = False
+
+        def add_scalar(self, *args):
+            pass
+
+        def flush(self):
+            pass
+
+        def close(self):
+            self.closed = True
+
+    log = _MetricsLog(tmp_path / "metrics.csv", Writer(), lambda *a: {})
+    log.background = True
+    queued = Future()
+    log.pending = [({"env_steps": 1, "critic_loss": 0.5}, Interrupted()), ({"env_steps": 2, "critic_loss": 0.25}, queued)]
+    writer = log.writer
+    with pytest.raises(KeyboardInterrupt):
+        log.close()
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert [(r["env_steps"], r["critic_loss"]) for r in rows] == [("1", "0.5"), ("2", "0.25")]
+    assert writer.closed and log.pending == []
 
 
 class SimpleAgent(NamedTuple):

@@ -956,19 +956,24 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         nonlocal next_eval, last_eval
         agent_state, _, stats, _ = carry
         eval_ended = False
+        failure = None  # an evaluation that failed: raised once the row is written without it
         if env_steps >= next_eval or finished:
             t_e = time.perf_counter()
             try:
                 results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
                                     reset_seeds(hc.seed + s, 1, env_steps, eval_env.num_envs))
                            for s in range(lanes)]
-            except ENDED_WORKER_ERRORS:
+            except ENDED_WORKER_ERRORS as err:
                 if not interrupt.requested:
-                    raise
+                    failure = err
                 # the Ctrl-C ended the async eval workers: the row is kept without its evaluation, as a sync run's
                 # row (its evaluation ends before the loop reads the signal), and the run stops after the row
                 eval_ended = True
-            if not eval_ended:
+            except Exception as err:  # noqa: BLE001 - out of memory, say: raised below once the row is safe
+                failure, eval_ended = err, True
+            if failure is not None:
+                eval_ended = False
+            elif not eval_ended:
                 row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
                 row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
                 if lanes > 1:
@@ -981,6 +986,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 if math.isfinite(v):
                     writer.add_scalar(k_, v, env_steps)
             writer.flush()
+        if failure is not None:  # the row (without its evaluation) is written; the caller saves the checkpoint due
+            raise failure
         return eval_ended
 
     def report_stop() -> None:

@@ -512,8 +512,9 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
                     k = jax.random.fold_in(eval_key, step)  # a function of the step: the same after a resume
                     evaluation = (state.agent, state.obs_stats, k)
                 due = done_it % checkpoint_every == 0 or done_it == n_iterations
-                try:
-                    log.add(row, evaluation, wait=done_it == n_iterations)
+                try:  # a checkpoint waits for the rows up to its step (their evaluations): a run killed after
+                    # it would otherwise lose them for good, as the resume starts after the checkpoint
+                    log.add(row, evaluation, wait=due)
                 except KeyboardInterrupt:  # a second signal: the interrupt's own checkpoint (below)
                     raise
                 except BaseException:  # an evaluation that failed (out of memory, say) does not cost the checkpoint
@@ -540,8 +541,10 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
         raise
     finally:
         interrupt.restore()
-        log.close()
-        plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)  # also of a run stopped early
+        try:
+            log.close()
+        finally:  # also of a run stopped early, or by a second signal while the last rows were written
+            plot_learning_curve(csv_path, run_dir / "learning_curve.png", cfg)
     return run_dir
 
 
@@ -697,7 +700,9 @@ class _MetricsLog:
     ready: the files are the same as if training had waited for the compile, and only the writing is later.
     With a `BackgroundEvaluator` (eval_device=cpu) every evaluation is submitted at once and runs beside
     training; a row is written once its evaluation (and every earlier row's) has come back.
-    More than `max_pending` waiting evaluations wait for the oldest ones; `wait=True` (the last row) for all.
+    More than `max_pending` waiting evaluations wait for the oldest ones; `wait=True` (a checkpoint's row, the
+    last row) for all. An evaluation that fails costs only itself: its row is written without it, then the
+    error is raised (after the later rows are written too, where `wait`).
     """
 
     def __init__(self, csv_path: Path, writer: Any, evaluate: Callable, max_pending: int = 8):
@@ -735,8 +740,17 @@ class _MetricsLog:
             for _, evaluation in self.pending:
                 if isinstance(evaluation, Future):
                     evaluation.cancel()  # False, and nothing changes, for one running or done
-        while self.pending and self._write_head(wait, final):
-            pass
+        failure = None
+        while self.pending:
+            try:
+                if not self._write_head(wait, final):
+                    break
+            except Exception as err:  # noqa: BLE001 - its row is written; where waiting, the later rows too
+                if not wait:
+                    raise
+                failure = failure or err
+        if failure is not None:
+            raise failure
 
     def _write_head(self, wait: bool = False, final: bool = False) -> bool:
         """Write the first queued row as `flush` would; False where it must wait and may not."""
@@ -753,8 +767,11 @@ class _MetricsLog:
                 except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
                     failure = e
         elif evaluation is not None and (done or wait):
-            row.update(_scalars(self.evaluate(*evaluation)))
-            self.last_eval = row["eval_return_mean"]
+            try:
+                row.update(_scalars(self.evaluate(*evaluation)))
+                self.last_eval = row["eval_return_mean"]
+            except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
+                failure = e
         self.pending.pop(0)
         _append_csv(self.csv_path, row)
         if self.writer is not None:
@@ -764,6 +781,8 @@ class _MetricsLog:
             self.writer.flush()
         if failure is not None:
             if not final:
+                if not self.background:  # in line: the error itself (out of memory, say), as the loop raises it
+                    raise failure
                 raise RuntimeError(f"the evaluation at env step {row['env_steps']:,} failed on "
                                    f"eval_device=cpu: {type(failure).__name__}: {failure}") from failure
             print(f"warning: the evaluation at env step {row['env_steps']:,} failed "
@@ -771,9 +790,16 @@ class _MetricsLog:
         return True
 
     def close(self) -> None:
-        """Write what is queued (see `flush(final=True)`) and close TensorBoard, also where a row cannot be written."""
+        """Write what is queued (see `flush(final=True)`) and close TensorBoard, also where a row cannot be written.
+        A second signal while it waits for a running evaluation: the queued rows are written without their
+        evaluations, then the signal goes on."""
         try:
             self.flush(final=True)
+        except BaseException:
+            for row, _ in self.pending:  # no evaluation is waited for again
+                _append_csv(self.csv_path, row)
+            self.pending = []
+            raise
         finally:
             if self.writer is not None:
                 self.writer.close()
@@ -839,7 +865,8 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
     mean, low, high = (np.array([float(r[k]) for r in rows]) for k in
                        ("eval_return_mean", "eval_return_min", "eval_return_max"))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, x, label in ((axes[0], steps, "env steps"), (axes[1], wall, "wall-clock s (this process)")):
+    for ax, x, label in ((axes[0], steps, "env steps"),
+                         (axes[1], wall, "wall-clock s of training (a resume's goes on from its run's last row)")):
         ax.plot(x, mean, marker="o")
         ax.fill_between(x, low, high, alpha=0.25)
         ax.xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())
