@@ -50,7 +50,7 @@ def main() -> None:
                                                         warmup_steps=0, learning_starts=0))
     state = trainer.init(jax.random.key(0))
     carry = (state.agent, state.buffer, state.obs_stats, state.key)
-    packed = np.zeros((1, trainer.row_size + 1), np.float32)
+    packed = np.zeros((1, trainer.packed_width), np.float32)
     print(f"{jax.devices()[0].device_kind}; carry of {len(jax.tree.leaves(carry))} leaves\n")
     print("| call | per step µs | dispatch µs |\n|---|---|---|")
     carry = bench("step: store + act", lambda c: trainer.step(c, packed, False, False, 256), carry, a.calls)

@@ -65,7 +65,7 @@ def host_step_setup(agent, num_envs: int, batch: int, buf) -> tuple:
     trainer = make_host_trainer(OBS, ACT, agent, cfg)
     assert cfg.updates_per_call == num_envs
     st = trainer.init(jax.random.key(0))
-    packed = np.zeros((num_envs, trainer.row_size + 1), np.float32)
+    packed = np.zeros((num_envs, trainer.packed_width), np.float32)
     packed[:, -1] = 1.0
     return trainer, (st.agent, buf, st.obs_stats, st.key), packed
 

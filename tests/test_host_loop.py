@@ -1092,12 +1092,14 @@ def test_host_n_step_transitions_match_a_numpy_reference_and_skip_reset_steps(n)
     packer = NStepPacker(n, envs_n, 3, 2, np.full(envs_n, gamma))
     one_step, multi = [], []
     packed1 = np.empty((envs_n, 3 + 2 + 2 + 3 + 1), np.float32)
-    packed = np.empty_like(packed1)
+    packed = np.empty((envs_n, 3 + 2 + 2 + 3 + 1 + 3), np.float32)  # and the envs' current obs
     for _ in range(steps):
         action = np.zeros((envs_n, 2), np.float32)
         step = env.step(action)
         one_step.append(fill_packed(packed1, obs, action, step, 1.0).copy())
         multi.append(packer.fill(packed, obs, action, step, 1.0).copy())
+        np.testing.assert_array_equal(multi[-1][:, -3:], step["next_obs"])  # what the policy acts on next
+        multi[-1] = multi[-1][:, :-3]
         obs = step["next_obs"]
     one_step, multi = np.array(one_step), np.array(multi)  # (steps, envs, 11)
     assert (multi[: n - 1, :, -1] == 0).all() and (one_step[: n - 1, :, -1] == 1).all()  # the filling keeps none
@@ -1135,15 +1137,82 @@ def test_a_host_run_with_n_step_learns_its_schedule(tmp_path):
     assert int(last["env_steps"]) == 200 and int(last["updates"]) > 0 and last["critic_loss"] not in ("", None)
 
 
-def test_a_host_n_step_run_learns_from_its_first_stored_rows_not_before(tmp_path):
-    """TQC+'s gate (learning_starts=null: learn once the env steps reach one batch) with n_step=3 and a batch of
-    2: two env steps reach it at the first vector step, but the window's two filling steps store nothing, so
-    the first update waits for the third vector step, the first that stores rows (its samples would be NaN)."""
+def test_a_host_n_step_run_learns_from_its_first_stored_rows_not_before(tmp_path, monkeypatch):
+    """TQC+'s gate (learning_starts=null: learn once the buffer holds one batch) with n_step=3: the window's two
+    filling steps store nothing, so the first update waits for one batch of stored rows, not of env steps
+    (batch 2: at the first vector step the env steps reach it and the buffer is empty, its samples NaN;
+    batch 32 at 8 envs: 32 env steps hold 16 rows)."""
+    import tqc_jax.host_loop as host_loop
+
+    first = []
+
+    def make(*args):
+        trainer = host_loop.make_host_trainer(*args)
+        real_step = trainer.step
+
+        def step(carry, packed, random, learn_now, batch_size):
+            out = real_step(carry, packed, random, learn_now, batch_size)
+            if learn_now and not first:
+                first.append((int(np.asarray(out[0][1].size)), batch_size))  # carry[1]: the buffer after the step
+            return out
+        return trainer._replace(step=step)
+
+    monkeypatch.setattr("tqc_jax.run.make_host_trainer", make)
     run_dir = run(_cfg(tmp_path, "gate", "n_step=3", "learning_starts=null", "batch_size=2", "warmup_steps=0",
                        "total_env_steps=12", "eval_every=2", "checkpoint_every=12"))
     rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
     updates = {int(r["env_steps"]): int(r["updates"]) for r in rows}
     assert updates[2] == updates[4] == 0 < updates[6] < updates[12]
+    assert first == [(2, 2)]
+    first.clear()
+    run(_cfg(tmp_path, "gate32", "n_step=3", "num_envs=8", "learning_starts=null", "batch_size=32", "warmup_steps=0",
+             "total_env_steps=96", "eval_every=1000", "checkpoint_every=1000"))
+    assert first and first[0][1] == 32 and 32 <= first[0][0] < 32 + 8
+
+
+@pytest.mark.parametrize("scan", [0, 4], ids=["step", "scan"])
+def test_a_host_n_step_policy_acts_on_each_envs_current_obs(tmp_path, monkeypatch, scan):
+    """With n_step > 1 a stored row's next_obs is the bootstrap obs of the start n − 1 steps back: the policy
+    must act on each env's current obs all the same (it acted on that stale obs, the previous episode's final
+    one after a reset, and on zeros while the window filled), in step-by-step and scan mode."""
+    import jax
+
+    import tqc_jax.host_loop as host_loop
+
+    acted, truth = [], []
+
+    def make(obs_size, action_size, agent, cfg):
+        real_act = agent.act
+
+        def act(params, obs, key=None, deterministic=False):
+            if not deterministic:  # the training policy (evaluation acts deterministically)
+                jax.debug.callback(lambda o: acted.append(np.asarray(o).copy()), obs, ordered=True)
+            return real_act(params, obs, key, deterministic)
+        return host_loop.make_host_trainer(obs_size, action_size, agent._replace(act=act), cfg)
+
+    real_reset, real_step = GymVectorEnv.reset, GymVectorEnv.step
+
+    def reset(self, *args, **kwargs):
+        obs = real_reset(self, *args, **kwargs)
+        if self.num_envs == 2:
+            truth.append(np.asarray(obs).copy())
+        return obs
+
+    def step(self, action):
+        out = real_step(self, action)
+        if self.num_envs == 2:
+            truth.append(np.asarray(out["next_obs"]).copy())
+        return out
+
+    monkeypatch.setattr("tqc_jax.run.make_host_trainer", make)
+    monkeypatch.setattr(GymVectorEnv, "reset", reset)
+    monkeypatch.setattr(GymVectorEnv, "step", step)
+    run(_cfg(tmp_path, "obs", "n_step=3", "warmup_steps=0", "learning_starts=0", "batch_size=2", "eval_envs=3",
+             "total_env_steps=40", "eval_every=1000", "checkpoint_every=1000", f"host_scan_steps={scan}"))
+    # the first action is on the reset obs, each later one on the obs its previous step returned
+    assert len(acted) >= 19 and all(np.array_equal(a, t) for a, t in zip(acted, truth))
+
+
 
 
 def test_host_n_step_uses_each_lanes_own_gamma(tmp_path, monkeypatch):

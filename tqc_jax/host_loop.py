@@ -263,6 +263,7 @@ class HostTrainer(NamedTuple):
     compiled_programs: Callable[[], dict[int, int]]  # batch size -> programs compiled for it (1 each)
     cfg: HostConfig
     row_size: int
+    packed_width: int  # one vector step's host→device array: the rows, the keep mask, (n-step) the current obs
     store_programs: Callable[[], int] = lambda: 0  # programs compiled for the step without updates (1)
     evaluate: Callable | None = None  # (agent_state, stats, key) -> dict, set where the eval env is built
     eval_env: Any = None
@@ -314,6 +315,9 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     example = Transition(obs=jnp.zeros((obs_size,)), action=jnp.zeros((action_size,)), reward=jnp.zeros(()),
                          discount=jnp.zeros(()), next_obs=jnp.zeros((obs_size,)))
     row_size = 2 * obs_size + action_size + 2
+    # the packed step: the rows, the keep-mask column and, with n_step > 1, the envs' current obs (a row's next_obs
+    # is then the bootstrap obs of the start n − 1 steps back, not what the policy acts on next)
+    packed_width = row_size + 1 + (obs_size if cfg.n_step > 1 else 0)
 
     def normalizer(stats: RunningStats):
         return stats.normalize if cfg.normalize_obs else (lambda x: x)
@@ -381,15 +385,16 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         return agent_state, mean_metrics(metrics)
 
     def store(buffer_state, stats, key, packed):
-        """packed (n, row_size + 1): the rows and the keep-mask column, stored; the key split in here (an
+        """packed (n, packed_width): the rows and the keep-mask column, stored; the key split in here (an
         eager split on the host would be extra device ops every step) into (next key, learn key, act key)."""
         rows, mask = packed[:, :row_size], packed[:, row_size] > 0.5
         buffer_state = buffer.add_rows(buffer_state, rows, mask)
         stats = masked_stats_update(stats, rows[:, :obs_size], mask)
-        return buffer_state, stats, rows[:, -obs_size:], jax.random.split(key, 3)  # the new obs
+        new_obs = packed[:, row_size + 1:] if packed_width > row_size + 1 else rows[:, -obs_size:]
+        return buffer_state, stats, new_obs, jax.random.split(key, 3)
 
     def per_lane(fn: Callable, n_lane_args: int) -> Callable:
-        """fn(*lane_args, packed, random) over the lanes (vmapped; packed (S·n, row_size + 1), lane s's rows
+        """fn(*lane_args, packed, random) over the lanes (vmapped; packed (S·n, packed_width), lane s's rows
         s·n ... (s+1)·n − 1), the action back as (S·n, action_size); fn itself without lanes."""
         if lanes == 1:
             return fn
@@ -454,7 +459,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
         active (0: a no-op step that changes nothing: the chunk ended early on the host), learn (this step's
         updates are kept) and random (the next action is uniform). The keys are split as the step-by-step
         loop splits them, so both modes follow the same random stream."""
-        packed_shape = jax.ShapeDtypeStruct((num_rows, row_size + 1), jnp.float32)
+        packed_shape = jax.ShapeDtypeStruct((num_rows, packed_width), jnp.float32)
         flags_shape = jax.ShapeDtypeStruct((3,), jnp.int32)
 
         def host_part(action):
@@ -508,7 +513,7 @@ def make_host_trainer(obs_size: int, action_size: int, agent: Agent, cfg: HostCo
     return HostTrainer(init=init, policy=lambda p, s, o: _policy(p, s, o), first_action=jax.jit(act), step=step,
                        compiled_batch_sizes=lambda: sorted(set(step_fns) | set(scan_fns)),
                        compiled_programs=lambda: {b: f._cache_size() for b, f in step_fns.items()},
-                       store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size,
+                       store_programs=store_jit._cache_size, cfg=cfg, row_size=row_size, packed_width=packed_width,
                        scan=scan if cfg.host_scan_steps > 0 else None,
                        scan_programs=lambda: {b: f._cache_size() for b, f in scan_fns.items()})
 
@@ -617,10 +622,14 @@ class NStepPacker:
 
     def fill(self, packed: np.ndarray, obs: np.ndarray, action: np.ndarray, step: dict[str, np.ndarray],
              reward_scale: float) -> np.ndarray:
-        """`fill_packed` with the n-step transitions: the vector step's single host→device array."""
+        """`fill_packed` with the n-step transitions: the vector step's single host→device array, its last
+        `obs_size` columns the envs' current obs (what the policy acts on next)."""
+        o, a = obs.shape[1], action.shape[1]
+        packed[:, -o:] = step["next_obs"]
+        rows = packed[:, :-o]  # a view: the rows and the keep mask, as `fill_packed` writes them
         self.complete = self.filled >= self.n - 1
         if not self.complete:  # the window fills: no transition is complete, no row is kept
-            packed[:] = 0.0
+            rows[:] = 0.0
         now = (obs, action, step["reward"] * reward_scale, step["terminated"].astype(np.float64),
                (step["terminated"] | step["truncated"]).astype(np.float64), step["next_obs"],
                step["valid"].astype(np.float64))
@@ -629,13 +638,12 @@ class NStepPacker:
         s_obs, s_action, s_reward, s_term, s_end, s_next, s_valid = seq  # (n, num_rows, ...)
         if self.complete:
             reward, discount, next_obs = n_step_sums(np, self.gamma, s_reward, s_term, s_end, s_next)
-            o, a = s_obs.shape[2], s_action.shape[2]
-            packed[:, :o] = s_obs[0]
-            packed[:, o:o + a] = s_action[0]
-            packed[:, o + a] = reward
-            packed[:, o + a + 1] = discount
-            packed[:, o + a + 2:-1] = next_obs
-            packed[:, -1] = s_valid[0]
+            rows[:, :o] = s_obs[0]
+            rows[:, o:o + a] = s_action[0]
+            rows[:, o + a] = reward
+            rows[:, o + a + 1] = discount
+            rows[:, o + a + 2:-1] = next_obs
+            rows[:, -1] = s_valid[0]
         self.obs, self.action, self.reward, self.terminated, self.ended, self.next_obs, self.valid = (x[1:] for x in seq)
         self.filled = min(self.filled + 1, self.n - 1)
         return packed
@@ -725,6 +733,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     credit = float(state.update_credit)
     key = state.key
     agent_state, buffer_state, stats = state.agent, state.buffer, state.obs_stats
+    # rows in each lane's buffer (saturating at capacity): env steps less the next-step reset steps, and with
+    # n_step > 1 less each window's filling steps (the gate that waits for one batch counts these)
+    lane_rows = np.asarray(buffer_state.size, np.int64).reshape(lanes).copy()
     csv_path, episodes_path = run_dir / "metrics.csv", run_dir / "episodes.csv"
     resumed_at = env_steps if cfg.get("resume") else None
     if resumed_at is not None:  # rows written after the checkpoint (a hard kill, a fault) would be repeated
@@ -818,7 +829,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     action = np.asarray(trainer.first_action(agent_state.actor_params, stats, jnp.asarray(obs), act_key,
                                              env_steps < hc.warmup_steps))
     carry = (agent_state, buffer_state, stats, key)
-    packed = np.empty((lanes * n, trainer.row_size + 1), np.float32)
+    packed = np.empty((lanes * n, trainer.packed_width), np.float32)
     nstep = None
     if hc.n_step > 1:  # each env row's gamma: its lane's (lane_hparams) or the config's
         gamma = np.repeat(np.atleast_1d(np.asarray(agent_state.hparams.gamma, np.float64)), n)  # (lanes · n,)
@@ -854,6 +865,14 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         print(f"pin_thread: the loop's thread on core {pinned['main']}, JAX's threads on the other "
               f"{len(pinned['others'])}", flush=True)
 
+    def learning_gate(batch_size: int) -> bool:
+        """Whether updates may run after this vector step: env steps past learning_starts (null: the buffer
+        holds one batch, as TQC+ starts), at least one stored row (an n-step window stores none while it
+        fills, and an empty buffer's samples are NaN), and a resume's refill done."""
+        rows = int(lane_rows.min())
+        started = env_steps >= learning_starts if learning_starts is not None else rows >= batch_size
+        return started and rows > 0 and env_steps >= refilled_at
+
     def env_part(action: np.ndarray) -> tuple[dict, bool, int]:
         """One vector step on the host: the envs, the step's rows into `packed`, the counters and the update
         credit. Returns (the env step, whether this step learns, the batch size it learns at)."""
@@ -874,10 +893,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         stored_per_lane = step["valid"].reshape(lanes, n).sum(axis=1)
         lane_steps[:] += stored_per_lane
         env_steps = int(lane_steps.min())
+        kept = packed[:, trainer.row_size].reshape(lanes, n).sum(axis=1).astype(np.int64)  # the keep-mask column
+        lane_rows[:] = np.minimum(lane_rows + kept, hc.buffer_capacity)
         stored = float(stored_per_lane.mean()) if lanes > 1 else int(stored_per_lane[0])
         batch_size = hc.batch_size_at(updates)
-        ready = ((env_steps >= learning_starts) if learning_starts is not None else (env_steps >= batch_size)) \
-            and env_steps >= refilled_at and (nstep is None or nstep.complete)  # n-step: once rows are stored
+        ready = learning_gate(batch_size)
         if ready:
             credit += hc.utd * stored
         learn_now = ready and credit >= hc.updates_per_call
@@ -1039,7 +1059,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             return noop_rows, noop_flags
 
     def chunk_fits() -> bool:
-        """Whether learning has started (n-step: the window is full) and a whole chunk runs before the next metrics row, checkpoint, end
+        """Whether learning has started (`learning_gate`) and a whole chunk runs before the next metrics row, checkpoint, end
         of the run or batch-size change can fall due. A chunk cut short still runs its remaining steps as no-ops, updates computed
         and dropped (the program's length is fixed), so a chunk that would be cut is run step by step
         instead: the same steps and results, no update wasted. A vector step stores at most `num_envs`
@@ -1049,9 +1069,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         gap = min(next_eval, next_checkpoint, hc.total_env_steps) - env_steps
         # before learning starts (and while a resume refills the buffer) no step keeps its updates: step by
         # step runs the store-only program there, where a chunk would compute every step's updates and drop them
-        gate = learning_starts if learning_starts is not None else hc.batch_size_at(updates)
-        return (env_steps >= max(gate, refilled_at) and (nstep is None or nstep.filled >= nstep.n - 1)
-                and gap > (k_steps - 1) * n_envs
+        return (learning_gate(hc.batch_size_at(updates)) and gap > (k_steps - 1) * n_envs
                 and hc.batch_size_at(updates + k_steps * hc.updates_per_call) == hc.batch_size_at(updates))
 
     def one_step() -> tuple[Any, bool]:
