@@ -219,8 +219,8 @@ def recipe(result: dict) -> str:
     """The overrides a run had beyond run_ours's own (its --extra): runs differing in them are not one group.
     Results from before `extra` was recorded: the command's words, less run_ours's own (so an --extra of one of
     those keys, max_episodes=200 say, was not told apart there)."""
-    if "extra" in result:
-        return " ".join(result["extra"])
+    if "extra" in result:  # less algo=..., which `impl` names (so archived results of the recipe match)
+        return " ".join(x for x in result["extra"] if not x.startswith("algo="))
     words = result.get("cmd", "").split()
     return " ".join(w for w in words[1:] if not w.startswith(_RUN_WORDS))
 

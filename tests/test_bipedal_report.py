@@ -130,5 +130,6 @@ def test_the_summary_keeps_apart_envs_counts_overrides_and_tasks_and_refuses_a_s
     # an --extra of a key run_ours sets itself (max_episodes): recorded as the run's extra, its own group
     short = [dict(easy(s, 60), extra=["max_episodes=200"]) for s in range(3)]
     assert bw.recipe(short[0]) == "max_episodes=200" and bw.recipe(dict(one[0], extra=[])) == ""
+    assert bw.recipe(dict(one[0], extra=["algo=droq"])) == bw.recipe(dict(one[0], cmd=one[0]["cmd"] + " algo=droq"))
     text = bw.report(one + short)
     assert "- tqc_jax tqc_plus, 1 env [max_episodes=200], easy: 3/3 seeds reached 300; episodes median 60" in text

@@ -341,6 +341,28 @@ def test_an_env_preset_run_under_another_algo_names_the_tuned_settings_it_keeps(
     kept = note("algo=sac", "env=ant", "algo.actor_lr=3e-4", "n_step=1", "algo.critic_layer_norm=false")
     assert "actor_lr" not in kept and "n_step" not in kept and "layer_norm" not in kept and "critic_lr=0.0006" in kept
     assert note("env=ant") is None and note("algo=sac", "env=halfcheetah") is None
+    # a preset of the host loop's TQC family (its keys under algo:, and top-level ones): the same rule
+    assert note("algo=droq", "env=hopper") == (
+        "note: env=hopper's preset is tuned for algo=tqc, and this algo=droq run keeps its algo.actor_lr=0.0006 "
+        "(droq: 0.0003), algo.critic_lr=0.0006 (droq: 0.0003), algo.alpha_lr=0.0006 (droq: 0.0003), "
+        "algo.n_dropped_per_critic=5 (droq: 2), warmup_steps=8192 (droq: 5000), learning_starts=8192 (droq: 5000); "
+        "override them for algo=droq's own")
+    assert note("algo=droq", "env=bipedal_walker") is None
+
+
+def test_only_the_packages_own_checks_become_config_errors():
+    """`_refusals`: a ValueError raised by one of this package's checks is a ConfigError (printed without a
+    traceback by the CLI); one raised in other code (a user's env, a library) stays the ValueError it is."""
+    from tqc_jax.config import _check_int
+    from tqc_jax.run import ConfigError, _refusals
+
+    with pytest.raises(ConfigError, match="batch_size=0 is invalid"):
+        with _refusals():
+            _check_int("batch_size", 0, 1)
+    with pytest.raises(ValueError, match="broadcast") as err:
+        with _refusals():
+            np.zeros(3) + np.zeros(4)  # a bug in a user's env, say
+    assert not isinstance(err.value, ConfigError)
 
 
 def test_unknown_config_key_fails_with_hydras_message(tmp_path):
@@ -811,21 +833,34 @@ def test_brax_html_render(tmp_path):
     assert np.ptp(frames[0]) > 0 and any(np.any(f != frames[0]) for f in frames[1:])  # a scene, and it moves
 
 
+def test_an_n_step_checkpoint_with_an_empty_buffer_is_resumed_as_holding_it(tmp_path, capsys):
+    """n_step=3, one vector step an iteration, a checkpoint after the first: the window's filling step stored
+    nothing, so the checkpoint's buffer is empty but there. The resume reads that from the checkpoint and
+    does not refill as for a checkpoint saved without its buffer."""
+    args = ["n_step=3", "unroll_length=1", "checkpoint_every=8", "eval_every=8"]
+    run(tiny_cfg(tmp_path / "n", *args, "total_env_steps=8"))
+    capsys.readouterr()
+    run(tiny_cfg(tmp_path / "n", *args, "total_env_steps=32", f"resume={tmp_path / 'n'}"))
+    assert "holds no replay buffer" not in capsys.readouterr().out
+    rows = list(csv.DictReader((tmp_path / "n" / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [8, 16, 24, 32]
+
+
 def test_the_refill_after_a_buffer_less_resume_is_the_buffer_it_lost_at_most_its_capacity():
     from tqc_jax.run import resume_refill_steps
 
-    cases = [  # (setting, env steps at the checkpoint, buffer size restored, capacity) -> env steps to refill
-        ((None, 3_000, 0, 100_000), 3_000),    # null: as many as the buffer held (one transition a step)
-        ((None, 250_000, 0, 100_000), 100_000),  # ... which is at most its capacity
-        ((500, 3_000, 0, 100_000), 500), ((0, 3_000, 0, 100_000), 0), ((10**6, 3_000, 0, 4_096), 4_096),
-        ((None, 0, 0, 100_000), 0),            # a fresh run
-        ((None, 3_000, 3_000, 100_000), 0),    # a checkpoint with its buffer
+    cases = [  # (setting, env steps at the checkpoint, whether it holds the buffer, capacity) -> env steps to refill
+        ((None, 3_000, False, 100_000), 3_000),    # null: as many as the buffer held (one transition a step)
+        ((None, 250_000, False, 100_000), 100_000),  # ... which is at most its capacity
+        ((500, 3_000, False, 100_000), 500), ((0, 3_000, False, 100_000), 0), ((10**6, 3_000, False, 4_096), 4_096),
+        ((None, 0, False, 100_000), 0),            # a fresh run
+        ((None, 3_000, True, 100_000), 0),    # a checkpoint with its buffer (empty, too: an n-step window filling)
     ]
-    for (setting, steps, size, capacity), expected in cases:
-        assert resume_refill_steps({"resume_refill_steps": setting}, steps, size, capacity) == expected
+    for (setting, steps, held, capacity), expected in cases:
+        assert resume_refill_steps({"resume_refill_steps": setting}, steps, held, capacity) == expected
     for bad in (-1, 2.5, True, "all"):
         with pytest.raises(ValueError, match=rf"resume_refill_steps={bad!r} is invalid: must be null"):
-            resume_refill_steps({"resume_refill_steps": bad}, 3_000, 0, 100_000)
+            resume_refill_steps({"resume_refill_steps": bad}, 3_000, False, 100_000)
 
 
 def test_a_resume_reads_whether_its_checkpoint_holds_the_buffer_from_the_checkpoint(tmp_path, monkeypatch):

@@ -700,7 +700,8 @@ def check_state(trainer: HostTrainer, env, state: HostState) -> None:
                              f"{restored.tolist()}: a resume keeps its run's settings (start a new run_dir instead)")
 
 
-def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostState) -> None:  # noqa: C901
+def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostState,  # noqa: C901
+        buffer_held: bool | None = None) -> None:
     """From `state` (fresh or restored by `tqc_jax.run.run`), the host loop with the on-device trainer's
     run directory: config.yaml (written by the caller),
     metrics.csv at logging points, episodes.csv (one row per finished training episode), TensorBoard,
@@ -788,7 +789,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     next_checkpoint = (env_steps // checkpoint_every + 1) * checkpoint_every
     learning_starts = hc.learning_starts
     # a resume without its buffer: no update before the buffer again holds as many transitions as it did
-    refill = resume_refill_steps(cfg, env_steps, int(np.max(np.asarray(buffer_state.size))), hc.buffer_capacity)
+    if buffer_held is None:  # a caller's own state: a buffer holding rows is taken for the checkpoint's
+        buffer_held = int(np.max(np.asarray(buffer_state.size))) > 0
+    refill = resume_refill_steps(cfg, env_steps, buffer_held, hc.buffer_capacity)
     refilled_at = env_steps + refill
     if refill:
         print(f"resume: the checkpoint holds no replay buffer; {refill:,} env steps refill it before updates "

@@ -54,14 +54,29 @@ class ConfigError(ValueError):
     names the field, its value and what is allowed). The CLI prints it without a traceback."""
 
 
+_OWN_SOURCES = tuple(str(Path(__file__).resolve().parents[1] / d) + os.sep for d in ("tqc_jax", "envs"))
+
+
+def _raised_by_a_check(err: BaseException) -> bool:
+    """Whether `err` was raised by this package's own code (a `raise ValueError(...)` of a check), not inside a
+    library or a user's env, where a ValueError is a fault whose traceback matters."""
+    tb = err.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and str(Path(tb.tb_frame.f_code.co_filename).resolve()).startswith(_OWN_SOURCES)
+
+
 @contextlib.contextmanager
 def _refusals():
-    """A ValueError raised inside (a check of the run's settings) becomes a ConfigError with its message."""
+    """A ValueError raised inside by one of this package's checks of the run's settings becomes a ConfigError
+    with its message; one raised in a library or a user's env code stays as it is (a fault, traceback kept)."""
     try:
         yield
     except ConfigError:
         raise
     except ValueError as err:
+        if not _raised_by_a_check(err):
+            raise
         raise ConfigError(str(err)) from err
 
 
@@ -437,7 +452,9 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
         if not isinstance(train_cfg, HostConfig):  # the on-device programs compile at once, not one by one
             trainer = compile_concurrently(trainer, key, wait_for_evaluate=False)  # training need not wait for it
         state = trainer.init(key)
+        buffer_held = True  # a fresh run's empty buffer is its own; a resume's is the checkpoint's, if it has one
         if resume:
+            buffer_held = holds_buffer(found[1], state)
             state = restore_state(found[1], state)
             if isinstance(train_cfg, HostConfig):
                 with _refusals():  # before the config is recorded: a refusal changes nothing
@@ -449,7 +466,7 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
             made.rmdir()  # a refused run leaves no directory of its own behind
         raise
     if isinstance(train_cfg, HostConfig):  # gymnasium: the host loop, same run directory
-        host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state)
+        host_loop.run(cfg, trainer, env, trainer.eval_env, run_dir, state, buffer_held)
         return run_dir
     csv_path = run_dir / "metrics.csv"
     resumed_at = int(state.env_steps) if resume else None
@@ -460,7 +477,7 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
     per_iteration = train_cfg.env_steps_per_iteration
     n_iterations = math.ceil(train_cfg.total_env_steps / per_iteration)
     start_iteration = int(state.env_steps) // per_iteration
-    refill = resume_refill_steps(cfg, int(state.env_steps), int(state.buffer.size), train_cfg.buffer_capacity)
+    refill = resume_refill_steps(cfg, int(state.env_steps), buffer_held, train_cfg.buffer_capacity)
     refill_iterations = min(math.ceil(refill / per_iteration), max(n_iterations - start_iteration - 1, 0))
     eval_every = max(int(cfg.get("eval_every", 10_000)) // per_iteration, 1)
     checkpoint_every = max(int(cfg.get("checkpoint_every", 50_000)) // per_iteration, 1)
@@ -593,7 +610,7 @@ def check_run_settings(cfg: dict, notes: bool = True) -> None:
     for key in _RUN_BOOLS:
         if key in cfg and not isinstance(cfg[key], bool):
             raise ValueError(f"{key}={cfg[key]!r} is invalid: must be true or false")
-    resume_refill_steps(cfg, 0, 0, 0)  # its value only (a refused resume must record none of its overrides)
+    resume_refill_steps(cfg, 0, True, 0)  # its value only (a refused resume must record none of its overrides)
     keep = cfg.get("keep_checkpoints")
     if keep is not None and (isinstance(keep, bool) or not isinstance(keep, int) or keep < 1):
         raise ValueError(f"keep_checkpoints={keep!r} is invalid: must be null (keep every checkpoint) or an integer "
@@ -625,10 +642,11 @@ def check_run_settings(cfg: dict, notes: bool = True) -> None:
 
 
 def preset_note(choices: Any, cfg: dict) -> str | None:
-    """The note for an env preset tuned for algo=tqc (the presets' `algo.*` keys) run under another algo: the
-    preset's settings that the run keeps and that differ from the chosen algo preset's own (`algo=sac env=ant`
-    keeps ant's LayerNorm critics, 6e-4 learning rates and 3-step returns), or None. `choices`: Hydra's
-    runtime choices (`env`, `algo`: the config group options picked)."""
+    """The note for an env preset tuned for algo=tqc (the presets' `algo.*` keys) run under another algo preset:
+    the env preset's settings that the run keeps and that differ from the chosen algo preset's own (env presets
+    win over algo presets: `algo=sac env=ant` keeps ant's LayerNorm critics, 6e-4 learning rates and 3-step
+    returns; `algo=droq env=hopper` its learning rates and d = 5), or None. `choices`: Hydra's runtime choices
+    (`env`, `algo`: the config group options picked)."""
     from omegaconf import OmegaConf
 
     env_choice, algo_choice = choices.get("env"), choices.get("algo")
@@ -638,11 +656,21 @@ def preset_note(choices: Any, cfg: dict) -> str | None:
         return None
     preset = OmegaConf.to_container(OmegaConf.load(env_file), resolve=False)
     own = OmegaConf.to_container(OmegaConf.load(algo_file), resolve=False)
+    if "@package _global_" in algo_file.read_text().split("\n", 1)[0]:  # droq, tqc_plus: algo.* and top-level keys
+        own_algo, own_top = own.get("algo") or {}, {k: v for k, v in own.items() if k not in ("algo", "defaults")}
+    else:  # sac: the algo group's own keys
+        own_algo, own_top = own, {}
     root = OmegaConf.to_container(OmegaConf.load(configs / "config.yaml"), resolve=False)
-    kept = [(f"algo.{k}", v, own.get(k)) for k, v in (preset.get("algo") or {}).items()
-            if k not in _TQC_ONLY and k in own and own[k] != v and (cfg.get("algo") or {}).get(k) == v]
-    if preset.get("n_step", 1) != 1 and cfg.get("n_step") == preset["n_step"]:
-        kept.append(("n_step", preset["n_step"], own.get("n_step", root.get("n_step", 1))))
+    unread = _TQC_ONLY if own_algo.get("name") == "sac" else set()  # named by check_run_settings' own note
+    run_algo = cfg.get("algo") or {}
+    kept = [(f"algo.{k}", v, own_algo[k]) for k, v in (preset.get("algo") or {}).items()
+            if k not in unread and k in own_algo and own_algo[k] != v and run_algo.get(k) == v]
+    for k, v in preset.items():
+        if k in ("env", "algo", "defaults"):
+            continue
+        mine = own_top.get(k, root.get(k) if k == "n_step" else None)  # n_step: the default 1 where not set
+        if (k in own_top or k == "n_step") and mine != v and cfg.get(k) == v:
+            kept.append((k, v, mine))
     if not kept:
         return None
     return (f"note: env={env_choice}'s preset is tuned for algo=tqc, and this algo={algo_choice} run keeps its "
@@ -1088,11 +1116,12 @@ def restore_state(path: Path, template: Any) -> Any:
     return checkpoint.restore(path, template._replace(buffer=None))._replace(buffer=template.buffer)
 
 
-def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, capacity: int) -> int:
+def resume_refill_steps(cfg: dict, env_steps: int, buffer_held: bool, capacity: int) -> int:
     """The env steps a run collects before its updates resume, where it continues a checkpoint saved without
-    its replay buffer (`checkpoint_buffer=false`): `resume_refill_steps`, or where that is null (the default)
-    as many as the buffer held at the checkpoint, `env_steps` (one transition a step), at most `capacity`; 0
-    for a run that starts afresh or has its buffer. On BipedalWalker (CPU, session 19, 2 seeds, 8,000 env steps
+    its replay buffer (`checkpoint_buffer=false`; `buffer_held` false, read from the checkpoint, `holds_buffer`):
+    `resume_refill_steps`, or where that is null (the default) as many as the buffer held at the checkpoint,
+    `env_steps` (one transition a step), at most `capacity`; 0 for a run that starts afresh or has its buffer
+    (even an empty one: an n-step run's checkpoint inside its window's filling steps). On BipedalWalker (CPU, session 19, 2 seeds, 8,000 env steps
     of learning after the resume) a 2,000-step refill (the loop's own pre-learning fill, the default before)
     gave no episode >= 250 in 46, against 9 in 27 for the runs uninterrupted with their buffers; refilling as
     many steps as the buffer held gave 7 in 33. Refilling costs env steps only, no updates (20,000 steps took
@@ -1102,7 +1131,7 @@ def resume_refill_steps(cfg: dict, env_steps: int, buffer_size: int, capacity: i
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
         raise ValueError(f"resume_refill_steps={value!r} is invalid: must be null (as many env steps as the buffer "
                          f"held, at most buffer_capacity) or an integer >= 0 (env steps)")
-    if env_steps == 0 or buffer_size > 0:
+    if env_steps == 0 or buffer_held:
         return 0
     return min(env_steps if value is None else value, capacity)
 
@@ -1468,17 +1497,20 @@ SWEEP_RECORD = "runs.csv"  # in a -m sweep's directory, beside Hydra's multirun.
 
 def _record_sweep_job(hydra_cfg: Any, status: str, started: list, error: str) -> None:
     """Append a sweep job's row to `<sweep dir>/runs.csv`: job number, status (finished, refused, failed,
-    interrupted), its run directory (empty where it was refused before one was known), its overrides, the error."""
+    interrupted), its run directory (absolute; empty where it was refused before one was known), its overrides,
+    the error's first line."""
     path = Path(hydra_cfg.sweep.dir) / SWEEP_RECORD
     path.parent.mkdir(parents=True, exist_ok=True)
-    row = [hydra_cfg.job.num, status, str(started[0]) if started else "", " ".join(hydra_cfg.overrides.task),
-           error.splitlines()[0][:500] if error else ""]
+    row = [hydra_cfg.job.num, status, str(Path(started[0]).resolve()) if started else "",
+           " ".join(hydra_cfg.overrides.task), error.splitlines()[0][:500] if error else ""]
     try:
-        with path.open("a", newline="") as f:
-            writer = csv.writer(f)
-            if f.tell() == 0:
-                writer.writerow(["job", "status", "run_dir", "overrides", "error"])
-            writer.writerow(row)
+        try:  # the header once: the job that creates the file writes it (parallel launchers' jobs too)
+            with path.open("x", newline="") as f:
+                csv.writer(f).writerow(["job", "status", "run_dir", "overrides", "error"])
+        except FileExistsError:
+            pass
+        with path.open("a", newline="") as f:  # one short write per row
+            csv.writer(f).writerow(row)
     except OSError as err:  # the record is a convenience: its failure never replaces the job's own result
         print(f"warning: could not record sweep job {hydra_cfg.job.num} in {path}: {err}", file=sys.stderr, flush=True)
 
