@@ -1466,10 +1466,11 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
     monkeypatch.setattr(host_loop, "evaluate", evaluate)
     cfg = _cfg(tmp_path, "ctrl_c", f"total_env_steps={200 if case == 'last-row' else 400}", "warmup_steps=20",
                "batch_size=16", "eval_every=100", "checkpoint_every=1000")
+    before = signal.getsignal(signal.SIGINT)  # Python's default; SIG_IGN where the suite runs as a background job
     with pytest.raises(BrokenPipeError if case == "fault" else KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()  # stdout back
-    assert len(evaluations) == 2 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert len(evaluations) == 2 and signal.getsignal(signal.SIGINT) is before  # the run's handler is gone
     found = latest(tmp_path / "ctrl_c" / "checkpoints")
     if case == "fault":
         assert found is None  # no periodic checkpoint was due, and a failure is no interrupt
