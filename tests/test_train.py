@@ -452,6 +452,11 @@ def test_n_step_learning_waits_for_its_first_stored_rows():
     assert int(state.agent.step) == 2 * cfg.updates_per_iteration
 
 
+def test_learning_starts_null_is_refused_on_device_naming_the_host_loop():
+    with pytest.raises(ValueError, match=r"learning_starts=null is invalid on device: .* is the host loop's"):
+        TrainConfig(learning_starts=None)
+
+
 def test_n_step_is_checked():
     with pytest.raises(ValueError, match="n_step=0 is invalid"):
         TrainConfig(n_step=0)

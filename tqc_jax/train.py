@@ -58,6 +58,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name, lo in (("num_envs", 1), ("unroll_length", 1), ("batch_size", 1), ("scan_unroll", 1), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
+        if self.learning_starts is None:
+            raise ValueError("learning_starts=null is invalid on device: must be an integer >= 0 (null, TQC+'s 'learn "
+                             "once the buffer holds one batch', is the host loop's)")
         for name, lo in (("buffer_capacity", 1), ("warmup_steps", 0), ("learning_starts", 0)):
             _check_int(name, getattr(self, name), lo, 2**31)  # compared with / held in the int32 counters
         _check_int("total_env_steps", self.total_env_steps, 1)
