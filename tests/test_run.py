@@ -1688,6 +1688,37 @@ def test_a_failed_background_evaluation_stops_the_run_without_losing_a_row(tmp_p
     assert [(r["env_steps"], r["eval_return_mean"]) for r in rows] == [("1", ""), ("2", "7.0")]
 
 
+def test_an_interrupts_checkpoint_is_written_after_the_rows_and_their_background_evaluations(tmp_path,
+                                                                                                 monkeypatch):
+    """eval_device=cpu, slowed evaluations queued behind each other, then Ctrl-C between iterations: the rows up
+    to the interrupt are written, evaluations included, before its checkpoint (a kill after the checkpoint lost
+    them for good; a plain stop cancelled the queued evaluations)."""
+    import time
+
+    import tqc_jax.run as run_module
+    from tqc_jax.train import BackgroundEvaluator
+
+    seen, real = [], run_module.save_on_interrupt
+
+    def save_on_interrupt(run_dir, current, *args, **kwargs):
+        rows = list(csv.DictReader((run_dir / "metrics.csv").open())) if (run_dir / "metrics.csv").exists() else []
+        seen.append((current()[0], [(int(r["env_steps"]), r["eval_return_mean"] != "") for r in rows]))
+        return real(run_dir, current, *args, **kwargs)
+
+    def interrupted_at_call_7(iteration, n, state):
+        if n == 7:
+            raise KeyboardInterrupt
+        return iteration(state)
+
+    monkeypatch.setattr(run_module, "save_on_interrupt", save_on_interrupt)
+    slow = BackgroundEvaluator._run
+    monkeypatch.setattr(BackgroundEvaluator, "_run", lambda self, args: time.sleep(0.3) or slow(self, args))
+    _wrap_trainer(monkeypatch, iteration=interrupted_at_call_7)
+    with pytest.raises(KeyboardInterrupt):
+        run(tiny_cfg(tmp_path / "i", "eval_device=cpu", "eval_every=64"))
+    assert seen == [(192, [(64, True), (128, True), (192, True)])]
+
+
 def test_a_second_signal_while_the_last_rows_are_written_keeps_them(tmp_path):
     """On the way out the log waits for a running background evaluation; a second Ctrl-C there writes every
     queued row without its evaluation, closes TensorBoard, then goes on as the interrupt."""

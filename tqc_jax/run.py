@@ -552,8 +552,10 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
         # the run then stops on that (NonFiniteError) and the last periodic checkpoint stays the good one
         watch.check()
         _check_finite(int(state.env_steps), {}, state.env_state.obs)
-        # the checkpoint first, the rows (`finally`) after: writing them may wait for an evaluation still
-        # running, and a second signal meanwhile must not cost the checkpoint
+        # the rows up to here before the checkpoint (a kill after it would lose them for good, the resume starting
+        # after it): background evaluations are waited for, and a second signal meanwhile writes the rows
+        # without them and still leaves the checkpoint to be saved
+        log.settle()
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg, train_cfg.normalize_obs)
         raise
     finally:
@@ -817,6 +819,27 @@ class _MetricsLog:
                   f"({type(failure).__name__}: {failure}); its row is written without it", file=sys.stderr)
         return True
 
+    def _write_rest(self) -> None:
+        """The queued rows, each without its evaluation (none is waited for again)."""
+        for row, _ in self.pending:
+            _append_csv(self.csv_path, row)
+        self.pending = []
+
+    def settle(self) -> None:
+        """Before an interrupt's checkpoint: write every queued row, waiting for the background evaluations (at
+        most `max_pending`); an in-line one still compiling is not waited for (written without it, as on the way
+        out). A second signal during the wait writes the rest without their evaluations and is absorbed here, so
+        the caller still saves its checkpoint; an evaluation that failed is reported, its row written without it."""
+        try:
+            self.flush(wait=self.background, final=not self.background)
+        except KeyboardInterrupt:
+            self._write_rest()
+            _say("a second signal: the rows waiting for their evaluations are written without them")
+        except Exception as err:  # noqa: BLE001 - the interrupt goes on; the failure is said
+            self._write_rest()
+            print(f"warning: an evaluation failed while the interrupted run wrote its rows ({type(err).__name__}: "
+                  f"{err}); its row is written without it", file=sys.stderr, flush=True)
+
     def close(self) -> None:
         """Write what is queued (see `flush(final=True)`) and close TensorBoard, also where a row cannot be written.
         A second signal while it waits for a running evaluation: the queued rows are written without their
@@ -824,9 +847,7 @@ class _MetricsLog:
         try:
             self.flush(final=True)
         except BaseException:
-            for row, _ in self.pending:  # no evaluation is waited for again
-                _append_csv(self.csv_path, row)
-            self.pending = []
+            self._write_rest()
             raise
         finally:
             if self.writer is not None:
