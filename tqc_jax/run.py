@@ -1546,7 +1546,8 @@ def main() -> None:
         from hydra.types import RunMode
 
         hydra_cfg = HydraConfig.get()
-        record = (lambda *row: _record_sweep_job(hydra_cfg, *row)) if hydra_cfg.mode == RunMode.MULTIRUN else None
+        sweep = hydra_cfg.mode == RunMode.MULTIRUN
+        record = (lambda *row: _record_sweep_job(hydra_cfg, *row)) if sweep else None
         started = []  # the run directory, once known
         try:
             if cfg.get("resume"):
@@ -1566,7 +1567,7 @@ def main() -> None:
                 raise
             # one run: the message alone, exit status 1. In a sweep Hydra reports each failed job and the other
             # points still run (a SystemExit would end the sweep); HYDRA_FULL_ERROR=1 keeps the traceback
-            if HydraConfig.get().mode != RunMode.RUN or os.environ.get("HYDRA_FULL_ERROR") == "1":
+            if sweep or os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
             print(f"Error: {err}\n(HYDRA_FULL_ERROR=1 shows the traceback)", file=sys.stderr, flush=True)
             raise SystemExit(1) from None
