@@ -1381,6 +1381,44 @@ def test_scan_mode_compiles_once_per_batch_size_and_raises_the_hosts_error(tmp_p
         host_loop.HostConfig(host_scan_steps=4, train_freq=2)
 
 
+def test_a_resume_from_an_interrupt_keeps_the_episodes_clock_running_forward(tmp_path, monkeypatch):
+    """Episodes are written between metrics rows with the run's clock: an interrupt 30 slow vector steps after the
+    first row saves that clock beside its checkpoint, and the resumed run's episodes go on from it. (From the last
+    row's wall_s, as before, they would go back by the 30 steps' time.)"""
+    import time
+
+    from tqc_jax.checkpoint import latest
+    from tqc_jax.run import interrupt_point, resume_config
+
+    real_step = GymVectorEnv.step
+    after_row = {"calls": 0}
+
+    def slow_then_interrupted(self, action):
+        if (tmp_path / "cut" / "metrics.csv").exists():
+            after_row["calls"] += 1
+            if after_row["calls"] == 30:
+                raise KeyboardInterrupt
+            time.sleep(0.02)
+        return real_step(self, action)
+
+    monkeypatch.setattr(GymVectorEnv, "step", slow_then_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(_cfg(tmp_path, "cut", "total_env_steps=100000", "warmup_steps=20", "eval_every=100",
+                 "checkpoint_every=100000"))
+    monkeypatch.setattr(GymVectorEnv, "step", real_step)
+    cut = tmp_path / "cut"
+    before = [float(r["wall_s"]) for r in csv.DictReader((cut / "episodes.csv").open())]
+    row_wall = float(list(csv.DictReader((cut / "metrics.csv").open()))[-1]["wall_s"])
+    assert before[-1] > row_wall + 0.3  # episodes written after the row, 0.02 s a step apart
+    step = latest(cut / "checkpoints")[0]
+    assert interrupt_point(cut, step)["wall_s"] >= before[-1]
+    run(resume_config(cut, [f"total_env_steps={step + 40}"]))
+    wall = [float(r["wall_s"]) for r in csv.DictReader((cut / "episodes.csv").open())]
+    assert len(wall) > len(before) and wall == sorted(wall)
+    metrics_wall = [float(r["wall_s"]) for r in csv.DictReader((cut / "metrics.csv").open())]
+    assert metrics_wall == sorted(metrics_wall) and metrics_wall[-1] >= before[-1]
+
+
 @pytest.mark.parametrize("signalled", [False, True])
 def test_a_non_finite_reward_stops_the_host_run_before_it_is_stored(tmp_path, monkeypatch, capsys, signalled):
     """The 30th vector step's reward of env 1 is NaN: the run stops at once, naming that step's env step and

@@ -1313,6 +1313,42 @@ def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch)
         run(tiny_cfg(tmp_path / "g", "eval_every=256", "progress=false"))
 
 
+def test_a_resume_from_an_interrupt_writes_the_rows_of_the_uninterrupted_run(tmp_path, monkeypatch):
+    """Pendulum's lockstep episodes (50 steps, 8 envs, 32 env steps an iteration) end at env steps 400 and 800, one
+    batch of 8 before each row (512, 1024). An interrupt at env step 832, after the second batch, checkpoints a
+    state whose row is not written yet: the resumed run's row at 1024 counts those 8 episodes (they ended in the
+    interrupted run, not the resumed one) with the uninterrupted run's mean return, and its wall_s goes on from
+    the interrupt's clock, not from the last row's."""
+    from tqc_jax.run import interrupt_point, resume_config
+
+    whole = run(tiny_cfg(tmp_path / "whole", "progress=false"))
+    expected = list(csv.DictReader((whole / "metrics.csv").open()))
+    assert [int(r["episodes_finished"]) for r in expected] == [8, 8]
+
+    def interrupted_at(iteration, n, state):
+        if n == 27:  # before the 27th iteration: the state is that of 26 (832 env steps), whole
+            raise KeyboardInterrupt
+        return iteration(state)
+
+    with monkeypatch.context() as m:
+        _wrap_trainer(m, iteration=interrupted_at)
+        with pytest.raises(KeyboardInterrupt):
+            run(tiny_cfg(tmp_path / "cut", "progress=false"))
+    cut = tmp_path / "cut"
+    point = interrupt_point(cut, 832)
+    assert point["episodes_finished"] == 8 and point["episode_return_sum"] < 0  # saved with its checkpoint
+    first_wall = float(list(csv.DictReader((cut / "metrics.csv").open()))[0]["wall_s"])
+    assert point["wall_s"] >= first_wall
+    run(resume_config(cut, []))
+    rows = list(csv.DictReader((cut / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024]
+    assert [int(r["episodes_finished"]) for r in rows] == [8, 8]
+    np.testing.assert_allclose([float(r["episode_return"]) for r in rows],
+                               [float(r["episode_return"]) for r in expected], rtol=1e-5)
+    assert float(rows[1]["wall_s"]) >= point["wall_s"]
+    assert interrupt_point(cut, 512) == {} and interrupt_point(tmp_path / "whole", 1024) == {}  # another step; none
+
+
 def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, monkeypatch, capsys):
     """orbax's forced save deletes the old directory before writing: a second signal there would leave none."""
     import tqc_jax.run as run_module

@@ -722,7 +722,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
 
     from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
-                             last_wall_s, save_on_interrupt, save_state, check_learned_state, save_after_failure)
+                             last_wall_s, interrupt_point, save_on_interrupt, save_state, check_learned_state, save_after_failure)
 
     run_dir = Path(run_dir)
     hc = trainer.cfg
@@ -807,7 +807,11 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
           + " to ".join(f"{hc.utd * b:.2f}" for b in sorted({hc.batch_sizes[0], hc.batch_sizes[-1]}))
           + (f", per-lane settings {dict(hc.lane_hparams)}" if hc.lane_hparams else ""), flush=True)
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
-    t0, last_eval, metrics = time.time() - last_wall_s(csv_path), float("nan"), {}  # resumed: from the last row's
+    # resumed: the clock goes on from the last row's wall_s, or from where an interrupt stopped it (so episodes.csv's
+    # wall_s, written between rows, never runs backwards)
+    t0 = time.time() - interrupt_point(run_dir, resumed_at).get("wall_s", last_wall_s(csv_path))
+    last_eval, metrics = float("nan"), {}
+
     def check_finite(name: str, values: np.ndarray, at_steps: Callable[[], np.ndarray], source: str = "") -> None:
         """Stop, naming the env step (the failing lane's own count, `at_steps()`: worked out only on a failure) and
         the quantity, on a value that is not finite: before it is stored, normalised or checkpointed."""
@@ -1143,6 +1147,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             if one_step()[1]:
                 return
 
+    def since_row() -> dict:  # saved with an interrupt's checkpoint: where the resume's clock goes on from
+        return {"wall_s": time.time() - t0}
+
     interrupt = DeferredInterrupt().install()
     try:
         if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
@@ -1150,7 +1157,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         else:
             run_step_mode()
     except KeyboardInterrupt:
-        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs)
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, since_row)
         raise
     except ENDED_WORKER_ERRORS as err:
         if not interrupt.requested:
@@ -1161,7 +1168,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
         _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
              f"{type(err).__name__}: {err})")
-        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs)
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, since_row)
         raise KeyboardInterrupt from err
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()

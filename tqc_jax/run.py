@@ -485,9 +485,14 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
           f"{train_cfg.updates_per_iteration} updates each (replay ratio {train_cfg.replay_ratio:.2f})", flush=True)
     for line in rounding_notes(cfg, per_iteration):
         print(line, flush=True)
-    t0 = time.time() - last_wall_s(csv_path)  # a resumed run's wall_s goes on from its last row's
+    # a resumed run's wall_s goes on from its last row's, or from where an interrupt stopped the clock
+    pending = interrupt_point(run_dir, resumed_at)  # its episodes since the last row too (the first row counts them)
+    t0 = time.time() - pending.get("wall_s", last_wall_s(csv_path))
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
+    # per iteration since the last row: (episodes ended, their returns' sum), device scalars; a resume from an
+    # interrupt's checkpoint starts from the sums the interrupted run had counted since its last row
+    ended = [(pending["episodes_finished"], pending["episode_return_sum"])] if "episodes_finished" in pending else []
     interrupt = DeferredInterrupt().install()
     watch = _NonFiniteWatch()
     try:
@@ -500,7 +505,6 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
                 state, nonfinite_at = trainer.collect(state)
                 watch.add(nonfinite_at)
             start_iteration += refill_iterations
-        ended = []  # per iteration since the last row: (episodes ended, their returns' sum), device scalars
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole
             state, metrics = trainer.iteration(state)
@@ -556,7 +560,12 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
         # after it): background evaluations are waited for, and a second signal meanwhile writes the rows
         # without them and still leaves the checkpoint to be saved
         log.settle()
-        save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg, train_cfg.normalize_obs)
+
+        def since_row() -> dict:
+            n_ended, return_sum = np.sum(np.asarray(jax.device_get(ended), np.float64).reshape(-1, 2), axis=0)
+            return dict(wall_s=time.time() - t0, episodes_finished=int(n_ended), episode_return_sum=float(return_sum))
+
+        save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg, train_cfg.normalize_obs, since_row)
         raise
     finally:
         interrupt.restore()
@@ -980,11 +989,14 @@ def _donated(state: Any) -> bool:
     return any(x.is_deleted() for x in jax.tree.leaves(state) if isinstance(x, jax.Array))
 
 
-def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict, normaliser: bool = True) -> None:
+def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict, normaliser: bool = True,
+                      since_row: Callable[[], dict] | None = None) -> None:
     """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
     second, immediate interrupt can fall inside a call that donated the state; then the last
     periodic checkpoint is the one to resume from. A state whose networks or normaliser went non-finite
-    since the last logging point is not saved: the last good checkpoint stays the latest."""
+    since the last logging point is not saved: the last good checkpoint stays the latest. `since_row()`: what
+    the loop counted since its last metrics row (its clock, `wall_s`; on device the episodes ended), saved
+    beside the checkpoint (`interrupt_point`) so that the resume's first row goes on from it."""
     try:
         step, state = current()
         if _donated(state):
@@ -1002,11 +1014,35 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
                      f"checkpoint is {found[1] if found else 'none'}")
                 return
             path = save_state(run_dir / "checkpoints", step, state, cfg)  # never delete it to rewrite it
+        if since_row is not None:  # once the checkpoint is whole: a point without its checkpoint is never read
+            write_text_atomically(run_dir / INTERRUPT_POINT, json.dumps({"env_steps": int(step), **since_row()}))
         _say(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}")
     except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
         found = checkpoint.latest(run_dir / "checkpoints")
         _say(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
              f"the last checkpoint is {found[1] if found else 'none'}")
+
+
+INTERRUPT_POINT = "interrupted.json"
+
+
+def interrupt_point(run_dir: Path, step: int | None) -> dict:
+    """What the run in `run_dir` had counted since its last metrics row when it was interrupted at env step `step`
+    (`save_on_interrupt`'s `since_row`: `wall_s`, the run's clock then; on device `episodes_finished` and
+    `episode_return_sum`, the episodes ended since that row), so that a resume from the interrupt's checkpoint
+    writes the rows the run would have written uninterrupted; {} for a fresh run (`step` None), a resume from
+    another checkpoint (a periodic one: its row was written, nothing is pending) or an unreadable file."""
+    path = run_dir / INTERRUPT_POINT
+    if step is None or not path.exists():
+        return {}
+    try:
+        point = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(point, dict) or point.get("env_steps") != int(step) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in point.values()):
+        return {}
+    return point
 
 
 def nonfinite_learned_lanes(state: Any, lanes: int = 1, normaliser: bool = True) -> list[int]:
