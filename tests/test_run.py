@@ -1256,10 +1256,10 @@ def test_a_sweep_with_a_bad_point_is_refused_before_its_first_job_naming_each_ba
     assert sweep_points(["-m", "-cd", "/elsewhere", "env=mine", "seed=0,1"]) is None
     assert sweep_points(["-m", "--cfg", "job", "algo.n_dropped_per_critic=40,2"]) is None
     with pytest.raises(SystemExit, match=r"(?s)the sweep has 2 invalid point\(s\) of 4; no job was run:\n"
-                                         r"  job 2 \(.*n_dropped_per_critic=40 .*\): ValueError: algo.n_dropped_per_"
+                                         r"  job 2 \(.*n_dropped_per_critic=40 .*\): algo.n_dropped_per_"
                                          r"critic=40 is invalid: must be an integer in \[0, 25\)\n  job 3 "):
         check_sweep(argv)
-    with pytest.raises(SystemExit, match=r"job 1 \(env=gym env.id=Pendulum-v1 utd=-1\): ValueError: utd=-1"):
+    with pytest.raises(SystemExit, match=r"job 1 \(env=gym env.id=Pendulum-v1 utd=-1\): utd=-1"):
         check_sweep(["-m", "env=gym", "env.id=Pendulum-v1", "utd=1,-1"])  # the host loop's config too
     check_sweep(["-m", "seed=0,1", "algo.n_dropped_per_critic=0,3"])
     check_sweep(["algo.n_dropped_per_critic=40"])  # no sweep: the run itself refuses it

@@ -1529,7 +1529,8 @@ def check_sweep(argv: list[str]) -> None:
                     check_run_settings(cfg, notes=False)
                     loop_configs(cfg)
                 except Exception as err:  # noqa: BLE001 - each point's own error, named below
-                    bad.append(f"  job {i} ({' '.join(point)}): {type(err).__name__}: {err}")
+                    own = isinstance(err, ValueError) and _raised_by_a_check(err)  # worded as a run's `Error:`
+                    bad.append(f"  job {i} ({' '.join(point)}): {'' if own else type(err).__name__ + ': '}{err}")
     finally:
         HydraConfig.instance().cfg = None  # Hydra's own run sets it again; in-process callers get it as it was
     if bad:
