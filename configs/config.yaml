@@ -41,6 +41,7 @@ batch_size_steps: 4       # ... in this many geometric sizes (one compiled updat
 max_episodes: null        # stop after this many training episodes (the last vector step finished: up to num_envs - 1 more)
 solved_return: null       # stop once the mean of the last 10 training episode returns reaches this
 num_seeds: 1              # lanes: seeds seed..seed+num_seeds-1 trained at once, vmapped in one process
+                          # (total_env_steps, warmup_steps, learning_starts then count each lane's env steps)
 lane_hparams: null        # lanes' own settings, one value per lane: {gamma: [0.99, 0.98], critic_lr: [3e-4, 7e-4]}
 pin_thread: auto          # the loop's Python thread on its own core (auto: on GPU/TPU with >= 2 cores); true / false
 host_scan_steps: auto     # K > 0: K vector steps per jitted call, each env step called back from the program;

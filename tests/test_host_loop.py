@@ -577,6 +577,19 @@ def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
         np.testing.assert_allclose(float(last[f"eval_return_mean_s{s}"]), float(ref["eval_return_mean"]), rtol=1e-3)
     assert float(last["eval_return_mean"]) == pytest.approx(
         (float(last["eval_return_mean_s3"]) + float(last["eval_return_mean_s4"])) / 2)
+    # the plain min / max / std are those of all the lanes' episodes: with two eval envs a lane's two returns
+    # are its mean ± its std
+    episodes = [float(last[f"eval_return_mean_s{s}"]) + sign * float(last[f"eval_return_std_s{s}"])
+                for s in (3, 4) for sign in (-1, 1)]
+    assert float(last["eval_return_min"]) == pytest.approx(min(episodes))
+    assert float(last["eval_return_max"]) == pytest.approx(max(episodes))
+    assert float(last["eval_return_std"]) == pytest.approx(np.std(episodes))
+    # each lane's learner metrics beside their mean over lanes (lanes of their own settings differ in them)
+    for s, single in singles.items():
+        ref = list(csv.DictReader((single / "metrics.csv").open()))[-1]
+        for key in ("critic_loss", "alpha", "mean_q"):
+            np.testing.assert_allclose(float(last[f"{key}_s{s}"]), float(ref[key]), rtol=1e-3)
+    assert float(last["critic_loss"]) == pytest.approx((float(last["critic_loss_s3"]) + float(last["critic_loss_s4"])) / 2)
     assert int(last["episodes"]) == len(rows)
 
 
@@ -902,6 +915,35 @@ def test_lane_hparams_give_each_lane_its_own_traced_settings():
     bad = HostConfig(num_seeds=2, lane_hparams={"n_dropped_per_critic": [1, 5]}, **kw)
     with pytest.raises(ValueError, match=r"n_dropped_per_critic=\[1.0, 5.0\] is invalid: each must be in \[0, 5\)"):
         make_host_trainer(3, 1, make_tqc(TQCConfig(**small), 3, 1), bad).init(initial_key(bad))
+    import jax.numpy as jnp
+
+    # NumPy and JAX scalars are the numbers they hold, as algo.* takes them
+    typed = HostConfig(num_seeds=2, lane_hparams={"gamma": np.array([0.99, 0.98], np.float32),
+                                                  "n_dropped_per_critic": jnp.arange(2)})
+    assert dict(typed.lane_hparams) == {"gamma": (pytest.approx(0.99), pytest.approx(0.98)),
+                                        "n_dropped_per_critic": (0.0, 1.0)}
+
+
+@pytest.mark.parametrize("algo, values, message", [
+    ("tqc", "[1,30]", r"lane_hparams.n_dropped_per_critic=\[1, 30\] is invalid: each must be in \[0, 5\)"),
+    ("sac", "[1,2]", r"lane_hparams.n_dropped_per_critic does not apply to this algorithm \(SACConfig has no")])
+def test_lane_hparams_the_algorithm_cannot_take_are_refused_before_the_run_directory(tmp_path, algo, values, message):
+    """Before, these passed every config check and failed in `init`, with the run directory already written
+    (config.yaml, policy.json) and a sweep's pre-check blind to them."""
+    from tqc_jax.run import ConfigError, check_sweep
+
+    from hydra import compose, initialize_config_dir
+
+    point = ["env=gym", "env.id=Pendulum-v1", f"algo={algo}", "algo.critic_hidden=[16]", "algo.actor_hidden=[16]",
+             "num_seeds=2", f"+lane_hparams={{n_dropped_per_critic:{values}}}"] + (
+        ["algo.n_quantiles=5"] if algo == "tqc" else [])
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=point + [f"run_dir={tmp_path / 'r'}", "progress=false"])
+    with pytest.raises(ConfigError, match=message):
+        run(cfg)
+    assert not (tmp_path / "r").exists()
+    with pytest.raises(SystemExit, match=message):
+        check_sweep(["-m", *point, "seed=0,1"])
 
 
 class SeedLength(gym.Env):

@@ -20,8 +20,10 @@ TQC+ (the BipedalWalker source), each piece usable alone:
 Seeds as lanes (`num_seeds` = S > 1): S independent runs, seeds `seed`, ..., `seed + S - 1`, in ONE
 process: every array of the state gets a leading lane axis, the jitted step is `vmap`ped over it,
 and the vector env holds S × `num_envs` envs (lane s owns envs s·num_envs ... (s+1)·num_envs − 1).
-A host loop is bound by the per-call cost on the host and by kernel latency, not by the GPU's
-arithmetic, so S lanes cost little more wall-clock than one: a seed sweep at the price of a run.
+A host loop on a GPU is bound by the per-call cost on the host and by kernel latency more than by the
+GPU's arithmetic, so S lanes are meant to cost much less wall-clock than S runs (not measured on a GPU
+yet; on a 2-core CPU, where the arithmetic is the bottleneck, they are slower: README, BENCHMARKS.md).
+`total_env_steps`, `warmup_steps` and `learning_starts` count each lane's env steps.
 Lane s is the run of seed `seed + s` (its keys, its env seeds, its evaluation seeds), except that
 the lanes share one update schedule: they learn in the same vector steps, the update credit
 following the lanes' mean stored transitions (a lane's own count differs only by its reset steps),
@@ -161,6 +163,9 @@ class HostConfig:
                 if name not in HParams._fields:
                     raise ValueError(f"lane_hparams has unknown key {name!r}: allowed are {list(HParams._fields)}")
                 values = list(values) if hasattr(values, "__iter__") and not isinstance(values, str) else values
+                if isinstance(values, list):  # NumPy / JAX scalars as the Python numbers they hold (as algo.* takes them)
+                    values = [v.item() if isinstance(v, (np.generic, np.ndarray, jax.Array)) and np.ndim(v) == 0
+                              else v for v in values]
                 if (not isinstance(values, list) or len(values) != self.num_seeds
                         or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                    for v in values)):
@@ -173,6 +178,7 @@ class HostConfig:
                                              "(atoms dropped per critic)")
                     else:
                         check_hparam(f"lane_hparams.{name}", name, v)
+                items[name] = values
             object.__setattr__(self, "lane_hparams",
                                tuple((k, tuple(float(v) for v in items[k])) for k in sorted(items)))
         if self.host_scan_steps > 0 and self.train_freq > 1:
@@ -232,11 +238,27 @@ def initial_key(cfg: HostConfig) -> jax.Array:
     return jnp.stack([jax.random.key(cfg.seed + s) for s in range(cfg.num_seeds)])
 
 
+def check_lane_hparams(cfg: HostConfig, algo_cfg: Any) -> None:
+    """`lane_hparams` against the algorithm's config, before anything is built or written: a setting the
+    algorithm has no traced value for (n_dropped_per_critic under SAC), atoms dropped outside [0, n_quantiles).
+    (`HostTrainer.init` checks the same against the agent itself, for a trainer built without a run.)"""
+    from tqc_jax.agent import HParams
+
+    for name, values in cfg.lane_hparams or ():
+        if not hasattr(algo_cfg, name):
+            takes = [k for k in HParams._fields if hasattr(algo_cfg, k)]
+            raise ValueError(f"lane_hparams.{name} does not apply to this algorithm ({type(algo_cfg).__name__} has "
+                             f"no {name}); the settings it takes per lane are {takes}")
+        if name == "n_dropped_per_critic" and max(values) >= algo_cfg.n_quantiles:
+            raise ValueError(f"lane_hparams.n_dropped_per_critic={[int(v) for v in values]} is invalid: each must be "
+                             f"in [0, {algo_cfg.n_quantiles}) (algo.n_quantiles={algo_cfg.n_quantiles})")
+
+
 def check_lane(index: int, cfg: HostConfig) -> None:
     """A valid lane index of `cfg`'s run, else an error naming the run's lanes."""
     if cfg.num_seeds == 1:
         if index != 0:
-            raise ValueError(f"lane={index} is invalid: this run has one seed (lane 0)")
+            raise ValueError(f"lane={index!r} is invalid: this run has one seed (lane 0)")
     elif isinstance(index, bool) or not isinstance(index, numbers.Integral) or not 0 <= index < cfg.num_seeds:
         raise ValueError(f"lane={index!r} is invalid: this run's lanes are 0..{cfg.num_seeds - 1} "
                          f"(seeds {cfg.seed}..{cfg.seed + cfg.num_seeds - 1})")
@@ -671,6 +693,25 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
                 eval_length_min=float(np.min(lengths)), eval_length_max=float(np.max(lengths)))
 
 
+def pooled_evaluation(results: list[dict]) -> dict:
+    """The lanes' `evaluate` results as one evaluation of all their episodes (each lane has the same number):
+    the mean of the means, the least min, the greatest max, the std over every episode (each lane's spread
+    plus its mean's distance from the pooled one); one lane's as it is."""
+    out = {}
+    for key in results[0]:
+        values = np.array([r[key] for r in results], np.float64)
+        if key.endswith("_min"):
+            out[key] = float(values.min())
+        elif key.endswith("_max"):
+            out[key] = float(values.max())
+        elif key.endswith("_std"):
+            means = np.array([r[key[:-4] + "_mean"] for r in results], np.float64)
+            out[key] = float(np.sqrt(np.mean(values ** 2 + (means - means.mean()) ** 2)))
+        else:
+            out[key] = float(values.mean())
+    return out
+
+
 def reset_seeds(seed: int, kind: int, count: int, n: int) -> list[int]:
     """`n` env seeds (one per env) for a reset of the run of seed `seed`: drawn by NumPy's SeedSequence from
     (seed, kind, count), so runs and lanes of different seeds share no env stream. (seed + i per env, as
@@ -713,8 +754,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     episodes running at the checkpoint are dropped and every env starts a fresh episode.
 
     With lanes (num_seeds > 1), episodes.csv has a `seed` column and numbers each seed's episodes on
-    their own; metrics.csv has each lane's evaluation (`eval_return_mean_s<seed>`, ...) and the mean
-    over lanes under the plain names; a stop rule (max_episodes, solved_return) waits for every lane to have met it
+    their own; metrics.csv has each lane's evaluation and learner metrics (`eval_return_mean_s<seed>`,
+    `critic_loss_s<seed>`, ...) and under the plain names the learner metrics' mean over lanes and the evaluation
+    of all lanes' episodes together (`pooled_evaluation`); a stop rule (max_episodes, solved_return) waits for every lane to have met it
     (solved_return at some episode: a lane that fell back since counts as stopped, as its own run would have).
     """
     import time
@@ -935,8 +977,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         """The metrics row (evaluation, CSV, TensorBoard) and the checkpoint due after the last vector step."""
         nonlocal phase, next_checkpoint, t_row
         finished = env_steps >= hc.total_env_steps or stop
-        if lanes > 1:  # the mean over lanes
+        if lanes > 1:  # the mean over lanes, and each lane's own (lanes of their own settings: lane_hparams)
             row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
+            row.update(_scalars({f"{k_}_s{seeds[s]}": np.asarray(v)[s] for k_, v in metrics.items()
+                                 for s in range(lanes)}))
         else:
             row = _scalars(metrics)
         row = {**row, "env_steps": env_steps, "updates": updates,
@@ -1002,7 +1046,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
                 eval_ended = False
             elif not eval_ended:
                 row["eval_s"] = time.perf_counter() - t_e  # after this row's wall_s: it counts in the next row's span
-                row.update({k_: float(np.mean([r_[k_] for r_ in results])) for k_ in results[0]})
+                row.update(pooled_evaluation(results))
                 if lanes > 1:
                     row.update({f"{k_}_s{seeds[s]}": v for s, r_ in enumerate(results) for k_, v in r_.items()})
                 last_eval = row["eval_return_mean"]

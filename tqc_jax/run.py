@@ -117,7 +117,9 @@ def loop_configs(cfg: Any) -> tuple[Any, Callable, Any]:
                                  f"evaluation steps host simulators already; leave it "
                                  f"{'null' if default is None else default}")
         host_fields = {f.name for f in dataclasses.fields(HostConfig)}
-        return algo_cfg, make_agent, HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
+        host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
+        host_loop.check_lane_hparams(host_cfg, algo_cfg)
+        return algo_cfg, make_agent, host_cfg
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
     train_cfg = TrainConfig(**{k: cfg[k] for k in train_fields if k in cfg})
@@ -210,7 +212,8 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
                 hint = ("; where it came from algo=droq or algo=tqc_plus: they are presets of the host loop. On "
                         "device updates_per_step counts updates per vector step (UTD x num_envs), and DroQ's "
                         "pieces are algo.critic_dropout=0.01 algo.critic_layer_norm=true and algo.policy_delay=updates_per_step")
-            raise ValueError(f"{name}={cfg[name]!r} does not apply to {where}; leave it at {default!r} "
+            shown = "null" if default is None else str(default).lower() if isinstance(default, bool) else repr(default)
+            raise ValueError(f"{name}={cfg[name]!r} does not apply to {where}; leave it at {shown} "
                              f"(it is a setting of the {'host loop' if other is HostConfig else 'on-device trainer'})"
                              + hint)
 
