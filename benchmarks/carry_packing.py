@@ -13,7 +13,8 @@ import sys, time
 import jax, jax.numpy as jnp, numpy as np
 from tqc_jax import buffer
 from tqc_jax.config import TQCConfig
-from tqc_jax.host_loop import HostConfig, make_host_trainer, masked_stats_update
+from tqc_jax.host_loop import HostConfig, make_host_trainer
+from tqc_jax.train import masked_stats_update
 from tqc_jax.tqc import make_tqc
 paper = "--paper" in sys.argv
 max_size = int(sys.argv[sys.argv.index("--max-size") + 1]) if "--max-size" in sys.argv else None

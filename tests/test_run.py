@@ -1039,6 +1039,8 @@ def test_benchmark_preset_settings_replace_the_named_presets_fields_and_bad_ones
     assert bench.PRESETS["C"]["train"]["num_envs"] == 512  # the preset itself is untouched
     assert bench._parse_spec("ant:C/updates_per_step=16:positional:3") == ("ant", "C/updates_per_step=16",
                                                                            "positional", 3)
+    # no backend given: positional for a Brax task, none for the pure-JAX envs (which refuse one)
+    assert bench._parse_spec("ant:C")[2] == "positional" and bench._parse_spec("pendulum:C")[2] is None
     with pytest.raises(SystemExit, match=r"preset setting 'num_env' in 'C/num_env=8' is unknown"):
         bench._parse_spec("ant:C/num_env=8")
     with pytest.raises(SystemExit, match=r"actor_lr='fast' is invalid: the value must be a Python literal"):
