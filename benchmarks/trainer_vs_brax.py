@@ -27,7 +27,7 @@ Run (GPU machine; each group fits one 10-minute device call):
     python benchmarks/trainer_vs_brax.py ours --runs ant:A,ant:B,hopper:B --budget-s 90 --out $OUT
     python benchmarks/trainer_vs_brax.py probe --tasks ant,humanoid --backends positional,mjx --out $OUT
     python benchmarks/trainer_vs_brax.py plot DIR [DIR ...] --out DIR   # one PNG per task, here
-A run spec is TASK:PRESET[/KEY=VALUE...][:BACKEND[:SEED]] (backend positional, none for pendulum / auv, seed 0 unless given; each KEY a
+A run spec is TASK:PRESET[/KEY=VALUE...][:BACKEND[:SEED]] (backend positional, swimmer's generalized, none for pendulum / auv, seed 0 unless given; each KEY a
 TrainConfig or TQCConfig field replacing the preset's, e.g. ant:C/num_envs=1024/actor_lr=3e-4:mjx:1).
 Times in the summary and the plot are when a return was known (`result_s`): with --eval-device cpu an
 evaluation runs beside training and its return is known after the parameters it scored were trained
@@ -198,10 +198,11 @@ def _parse_spec(spec: str) -> tuple[str, str, str, int]:
     if len(parts) < 2 or len(parts) > 4:
         raise SystemExit(f"run spec {spec!r} is invalid: TASK:PRESET[/KEY=VALUE...][:BACKEND[:SEED]]")
     task, preset = parts[0], parts[1]
-    # Brax tasks default to positional; the pure-JAX envs (pendulum, auv) have no simulator backend
-    from envs.brax_envs import BRAX_ENVS
+    # Brax tasks default to positional (swimmer to the one backend it has); pendulum and auv have no backend
+    from envs.brax_envs import BRAX_ENVS, ONLY_BACKEND
 
-    backend = parts[2] if len(parts) > 2 and parts[2] else "positional" if task in BRAX_ENVS else None
+    default = ONLY_BACKEND.get(task, "positional") if task in BRAX_ENVS else None
+    backend = parts[2] if len(parts) > 2 and parts[2] else default
     seed = int(parts[3]) if len(parts) > 3 else 0
     _preset_settings(preset)  # an unknown preset or setting fails here, before any run starts
     return task, preset, backend, seed
@@ -422,7 +423,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
     t_env, t_full = med(collect_times), med(full_iter_times)
     learn_wall = float(np.sum(full_iter_times))
     return dict(
-        name=f"ours_{task}_{preset_name}_{backend}_s{seed}", impl="tqc_jax", task=task, preset=preset_name,
+        name=f"ours_{task}_{preset_name}_{backend or 'jax'}_s{seed}", impl="tqc_jax", task=task, preset=preset_name,
         backend=backend, seed=seed, train_cfg=train_kw, algo_cfg={k: list(v) if isinstance(v, tuple) else v
                                                                    for k, v in algo_kw.items()},
         replay_ratio=cfg.replay_ratio, budget_s=budget, wall_s=total, build_s=t_built, import_s=t_import,

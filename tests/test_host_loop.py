@@ -590,6 +590,9 @@ def test_lane_s_is_the_run_of_seed_plus_s(lanes_run):
         for key in ("critic_loss", "alpha", "mean_q"):
             np.testing.assert_allclose(float(last[f"{key}_s{s}"]), float(ref[key]), rtol=1e-3)
     assert float(last["critic_loss"]) == pytest.approx((float(last["critic_loss_s3"]) + float(last["critic_loss_s4"])) / 2)
+    lane_columns = [k for k in last if k.endswith("_s3")]  # each a plain column's name + _s3, vector metrics too
+    assert any(re.fullmatch(r".*_\d+_s3", k) for k in lane_columns)  # a vector metric's element, e.g. _0_s3
+    assert all(k[:-3] in last and k[:-3] + "_s4" in last for k in lane_columns)
     assert int(last["episodes"]) == len(rows)
 
 
@@ -922,6 +925,9 @@ def test_lane_hparams_give_each_lane_its_own_traced_settings():
                                                   "n_dropped_per_critic": jnp.arange(2)})
     assert dict(typed.lane_hparams) == {"gamma": (pytest.approx(0.99), pytest.approx(0.98)),
                                         "n_dropped_per_critic": (0.0, 1.0)}
+    for one in (np.array(0.99), jnp.asarray(0.99)):  # a single number, not one per lane: the usual refusal
+        with pytest.raises(ValueError, match=r"lane_hparams.gamma=0.99.* is invalid: must be a list of num_seeds=2"):
+            HostConfig(num_seeds=2, lane_hparams={"gamma": one})
 
 
 @pytest.mark.parametrize("algo, values, message", [
@@ -1453,7 +1459,7 @@ def test_a_resume_from_an_interrupt_keeps_the_episodes_clock_running_forward(tmp
     row_wall = float(list(csv.DictReader((cut / "metrics.csv").open()))[-1]["wall_s"])
     assert before[-1] > row_wall + 0.3  # episodes written after the row, 0.02 s a step apart
     step = latest(cut / "checkpoints")[0]
-    assert interrupt_point(cut, step)["wall_s"] >= before[-1]
+    assert interrupt_point(cut / "checkpoints" / f"step_{step}", step)["wall_s"] >= before[-1]
     run(resume_config(cut, [f"total_env_steps={step + 40}"]))
     wall = [float(r["wall_s"]) for r in csv.DictReader((cut / "episodes.csv").open())]
     assert len(wall) > len(before) and wall == sorted(wall)

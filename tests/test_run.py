@@ -1041,6 +1041,7 @@ def test_benchmark_preset_settings_replace_the_named_presets_fields_and_bad_ones
                                                                            "positional", 3)
     # no backend given: positional for a Brax task, none for the pure-JAX envs (which refuse one)
     assert bench._parse_spec("ant:C")[2] == "positional" and bench._parse_spec("pendulum:C")[2] is None
+    assert bench._parse_spec("swimmer:C")[2] == "generalized"  # the one backend Brax has it on
     with pytest.raises(SystemExit, match=r"preset setting 'num_env' in 'C/num_env=8' is unknown"):
         bench._parse_spec("ant:C/num_env=8")
     with pytest.raises(SystemExit, match=r"actor_lr='fast' is invalid: the value must be a Python literal"):
@@ -1118,6 +1119,38 @@ def test_an_interrupt_does_not_checkpoint_a_state_gone_non_finite_since_the_last
         save_on_interrupt(tmp_path, lambda: (16, bad), {})
         assert checkpoint.latest(tmp_path / "checkpoints")[0] == 8  # the good one stays the latest
         assert "holds a non-finite parameter or normaliser value" in capsys.readouterr().out
+
+
+def test_an_interrupt_whose_counts_cannot_be_written_still_reports_its_checkpoint(tmp_path, monkeypatch, capsys):
+    """The since-last-row counts go into the checkpoint once it is whole; a failure there (a full disk) costs only
+    them: the message names the checkpoint saved, not "could not be saved"."""
+    from typing import NamedTuple
+
+    import tqc_jax.run as run_module
+    from tqc_jax import checkpoint
+    from tqc_jax.run import interrupt_point, save_on_interrupt
+
+    class State(NamedTuple):
+        agent: dict
+        obs_stats: dict
+        buffer: None = None
+
+    good = State({"w": jnp.ones(3)}, {"mean": jnp.zeros(2)})
+    save_on_interrupt(tmp_path, lambda: (8, good), {}, since_row={"wall_s": 1.5})
+    assert interrupt_point(tmp_path / "checkpoints" / "step_8", 8) == {"env_steps": 8, "wall_s": 1.5}
+    real = run_module.write_text_atomically
+
+    def full_disk(path, text):
+        if path.name == run_module.INTERRUPT_POINT:
+            raise OSError(28, "No space left on device")
+        return real(path, text)
+
+    monkeypatch.setattr(run_module, "write_text_atomically", full_disk)
+    save_on_interrupt(tmp_path, lambda: (16, good), {}, since_row={"wall_s": 2.5})
+    out = capsys.readouterr().out
+    assert "interrupted at env step 16: checkpoint" in out and "counts since the last row were not saved" in out
+    assert checkpoint.latest(tmp_path / "checkpoints")[0] == 16
+    assert interrupt_point(tmp_path / "checkpoints" / "step_16", 16) == {}
 
 
 @pytest.mark.parametrize("loop", ["on-device", "host", "host-async", "host-scan"])
@@ -1320,7 +1353,13 @@ def test_a_resume_from_an_interrupt_writes_the_rows_of_the_uninterrupted_run(tmp
     batch of 8 before each row (512, 1024). An interrupt at env step 832, after the second batch, checkpoints a
     state whose row is not written yet: the resumed run's row at 1024 counts those 8 episodes (they ended in the
     interrupted run, not the resumed one) with the uninterrupted run's mean return, and its wall_s goes on from
-    the interrupt's clock, not from the last row's."""
+    the interrupt's clock, read before the checkpoint was written (a 5-s save here), not from the last row's.
+    Another history that reaches step 832 (a resume from 512 whose own periodic checkpoint is at 832) carries
+    none of it: the counts are kept inside the interrupt's checkpoint, not beside it."""
+    import shutil
+    import time
+
+    import tqc_jax.run as run_module
     from tqc_jax.run import interrupt_point, resume_config
 
     whole = run(tiny_cfg(tmp_path / "whole", "progress=false"))
@@ -1332,15 +1371,24 @@ def test_a_resume_from_an_interrupt_writes_the_rows_of_the_uninterrupted_run(tmp
             raise KeyboardInterrupt
         return iteration(state)
 
+    real_save = run_module.save_state
+
+    def slow_save(directory, step, state, cfg):  # a big buffer's save: not training time
+        if step == 832:
+            time.sleep(5.0)
+        return real_save(directory, step, state, cfg)
+
     with monkeypatch.context() as m:
         _wrap_trainer(m, iteration=interrupted_at)
+        m.setattr(run_module, "save_state", slow_save)
         with pytest.raises(KeyboardInterrupt):
             run(tiny_cfg(tmp_path / "cut", "progress=false"))
     cut = tmp_path / "cut"
-    point = interrupt_point(cut, 832)
+    shutil.copytree(cut, tmp_path / "other")
+    point = interrupt_point(cut / "checkpoints" / "step_832", 832)
     assert point["episodes_finished"] == 8 and point["episode_return_sum"] < 0  # saved with its checkpoint
     first_wall = float(list(csv.DictReader((cut / "metrics.csv").open()))[0]["wall_s"])
-    assert point["wall_s"] >= first_wall
+    assert first_wall <= point["wall_s"] < first_wall + 4.5  # the 5-s save is not in it
     run(resume_config(cut, []))
     rows = list(csv.DictReader((cut / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows] == [512, 1024]
@@ -1348,7 +1396,28 @@ def test_a_resume_from_an_interrupt_writes_the_rows_of_the_uninterrupted_run(tmp
     np.testing.assert_allclose([float(r["episode_return"]) for r in rows],
                                [float(r["episode_return"]) for r in expected], rtol=1e-5)
     assert float(rows[1]["wall_s"]) >= point["wall_s"]
-    assert interrupt_point(cut, 512) == {} and interrupt_point(tmp_path / "whole", 1024) == {}  # another step; none
+    assert interrupt_point(cut / "checkpoints" / "step_512", 512) == {}  # a periodic checkpoint: nothing pending
+    assert interrupt_point(cut / "checkpoints" / "step_832", 512) == {}  # not its step
+
+    # the other history: step_832 lost, a resume from 512 writes a row and a periodic checkpoint at 832, fails
+    # after it, and is resumed from that 832
+    other = tmp_path / "other"
+    shutil.rmtree(other / "checkpoints" / "step_832")
+
+    def failing_after_832(iteration, n, state):
+        if n == 11:  # iterations 17..26 were calls 1..10
+            raise RuntimeError("a fault after the checkpoint at 832")
+        return iteration(state)
+
+    with monkeypatch.context() as m:
+        _wrap_trainer(m, iteration=failing_after_832)
+        with pytest.raises(RuntimeError, match="a fault after the checkpoint"):
+            run(resume_config(other, ["checkpoint_every=416"]))
+    assert interrupt_point(other / "checkpoints" / "step_832", 832) == {}
+    run(resume_config(other, []))
+    rows = list(csv.DictReader((other / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows] == [512, 832, 1024]
+    assert [int(r["episodes_finished"]) for r in rows] == [8, 8, 0]  # the 8 of step 800 in the row at 832 only
 
 
 def test_an_interrupt_never_rewrites_a_checkpoint_of_the_same_step(tmp_path, monkeypatch, capsys):

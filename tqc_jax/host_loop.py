@@ -162,6 +162,8 @@ class HostConfig:
             for name, values in items.items():
                 if name not in HParams._fields:
                     raise ValueError(f"lane_hparams has unknown key {name!r}: allowed are {list(HParams._fields)}")
+                if isinstance(values, (np.ndarray, jax.Array)) and np.ndim(values) == 0:
+                    values = values.item()  # one number, not a list: refused below
                 values = list(values) if hasattr(values, "__iter__") and not isinstance(values, str) else values
                 if isinstance(values, list):  # NumPy / JAX scalars as the Python numbers they hold (as algo.* takes them)
                     values = [v.item() if isinstance(v, (np.generic, np.ndarray, jax.Array)) and np.ndim(v) == 0
@@ -762,6 +764,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     import time
     from pathlib import Path
 
+    from tqc_jax import checkpoint
     from tqc_jax.run import (_append_csv, _check_finite, plot_learning_curve, _Progress, _scalars, _steps_at_most,
                              _say, _tensorboard, DeferredInterrupt, drop_rows_after, resume_refill_steps,
                              last_wall_s, interrupt_point, save_on_interrupt, save_state, check_learned_state, save_after_failure)
@@ -851,7 +854,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
     progress = _Progress(hc.total_env_steps, env_steps) if cfg.get("progress", True) else None
     # resumed: the clock goes on from the last row's wall_s, or from where an interrupt stopped it (so episodes.csv's
     # wall_s, written between rows, never runs backwards)
-    t0 = time.time() - interrupt_point(run_dir, resumed_at).get("wall_s", last_wall_s(csv_path))
+    resumed_from = checkpoint.latest(run_dir / "checkpoints") if resumed_at is not None else None
+    t0 = time.time() - interrupt_point(resumed_from[1] if resumed_from and resumed_from[0] == resumed_at else None,
+                                       resumed_at).get("wall_s", last_wall_s(csv_path))
     last_eval, metrics = float("nan"), {}
 
     def check_finite(name: str, values: np.ndarray, at_steps: Callable[[], np.ndarray], source: str = "") -> None:
@@ -979,8 +984,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         finished = env_steps >= hc.total_env_steps or stop
         if lanes > 1:  # the mean over lanes, and each lane's own (lanes of their own settings: lane_hparams)
             row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
-            row.update(_scalars({f"{k_}_s{seeds[s]}": np.asarray(v)[s] for k_, v in metrics.items()
-                                 for s in range(lanes)}))
+            row.update({f"{name}_s{seeds[s]}": x for s in range(lanes)  # dropped_per_critic_0_s3, as eval's _s3
+                        for name, x in _scalars({k_: np.asarray(v)[s] for k_, v in metrics.items()}).items()})
         else:
             row = _scalars(metrics)
         row = {**row, "env_steps": env_steps, "updates": updates,
@@ -1191,19 +1196,17 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             if one_step()[1]:
                 return
 
-    def since_row() -> dict:  # saved with an interrupt's checkpoint: where the resume's clock goes on from
-        return {"wall_s": time.time() - t0}
-
     interrupt = DeferredInterrupt().install()
     try:
         if trainer.scan is not None:  # scan mode: host_scan_steps vector steps per call
             run_scan_mode()
         else:
             run_step_mode()
-    except KeyboardInterrupt:
-        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, since_row)
+    except KeyboardInterrupt:  # the clock saved with the checkpoint (a resume's goes on from it): before the save
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, {"wall_s": time.time() - t0})
         raise
     except ENDED_WORKER_ERRORS as err:
+        stopped_at = time.time()
         if not interrupt.requested:
             raise
         # a terminal's Ctrl-C reaches the async env workers too: one that ended fails the env call under way
@@ -1212,7 +1215,7 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         # other error (a NonFiniteError, say) is raised as it is, and no checkpoint is written for it
         _say(f"\ninterrupt: stopping here with a checkpoint (the env workers it reached ended first: "
              f"{type(err).__name__}: {err})")
-        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, since_row)
+        save_on_interrupt(run_dir, current_state, cfg, hc.normalize_obs, {"wall_s": stopped_at - t0})
         raise KeyboardInterrupt from err
     finally:  # the host simulators' worker processes end with the run, however it ends
         interrupt.restore()

@@ -489,7 +489,7 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
     for line in rounding_notes(cfg, per_iteration):
         print(line, flush=True)
     # a resumed run's wall_s goes on from its last row's, or from where an interrupt stopped the clock
-    pending = interrupt_point(run_dir, resumed_at)  # its episodes since the last row too (the first row counts them)
+    pending = interrupt_point(found[1] if resume else None, resumed_at)  # and its episodes since the last row
     t0 = time.time() - pending.get("wall_s", last_wall_s(csv_path))
     eval_key = jax.random.key(train_cfg.seed + 1)
     progress = _Progress(train_cfg.total_env_steps, start_iteration * per_iteration) if cfg.get("progress", True) else None
@@ -550,6 +550,7 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
                 if progress is not None:
                     progress.show(step, log.last_eval, newline=True)
     except KeyboardInterrupt:
+        stopped_at = time.time()  # the clock a resume goes on from: not the settling's and the save's time
         if _donated(state):
             found = checkpoint.latest(run_dir / "checkpoints")  # a second signal, inside the iteration that took
             _say(f"interrupted inside an iteration (a second signal): the state was handed to it, so nothing is "
@@ -562,12 +563,9 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
         # the rows up to here before the checkpoint (a kill after it would lose them for good, the resume starting
         # after it): background evaluations are waited for, and a second signal meanwhile writes the rows
         # without them and still leaves the checkpoint to be saved
+        n_ended, return_sum = np.sum(np.asarray(jax.device_get(ended), np.float64).reshape(-1, 2), axis=0)
+        since_row = dict(wall_s=stopped_at - t0, episodes_finished=int(n_ended), episode_return_sum=float(return_sum))
         log.settle()
-
-        def since_row() -> dict:
-            n_ended, return_sum = np.sum(np.asarray(jax.device_get(ended), np.float64).reshape(-1, 2), axis=0)
-            return dict(wall_s=time.time() - t0, episodes_finished=int(n_ended), episode_return_sum=float(return_sum))
-
         save_on_interrupt(run_dir, lambda: (int(state.env_steps), state), cfg, train_cfg.normalize_obs, since_row)
         raise
     finally:
@@ -927,7 +925,7 @@ def _plot_learning_curve(csv_path: Path, png_path: Path, cfg: dict) -> None:
                        ("eval_return_mean", "eval_return_min", "eval_return_max"))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, x, label in ((axes[0], steps, "env steps"),
-                         (axes[1], wall, "wall-clock s of training (a resume's goes on from its run's last row)")):
+                         (axes[1], wall, "wall-clock s of training (a resume's goes on from where its run stopped)")):
         ax.plot(x, mean, marker="o")
         ax.fill_between(x, low, high, alpha=0.25)
         ax.xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())
@@ -993,13 +991,14 @@ def _donated(state: Any) -> bool:
 
 
 def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg: dict, normaliser: bool = True,
-                      since_row: Callable[[], dict] | None = None) -> None:
+                      since_row: dict | None = None) -> None:
     """An interrupted loop: checkpoint the state reached, so a resume loses nothing. Best effort: a
     second, immediate interrupt can fall inside a call that donated the state; then the last
     periodic checkpoint is the one to resume from. A state whose networks or normaliser went non-finite
-    since the last logging point is not saved: the last good checkpoint stays the latest. `since_row()`: what
-    the loop counted since its last metrics row (its clock, `wall_s`; on device the episodes ended), saved
-    beside the checkpoint (`interrupt_point`) so that the resume's first row goes on from it."""
+    since the last logging point is not saved: the last good checkpoint stays the latest. `since_row`: what
+    the loop had counted since its last metrics row when the interrupt stopped it (its clock, `wall_s`, read
+    before the rows were settled and the checkpoint written; on device the episodes ended), saved inside the
+    checkpoint (`interrupt_point`) so that a resume from it writes the uninterrupted run's rows."""
     try:
         step, state = current()
         if _donated(state):
@@ -1017,9 +1016,14 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
                      f"checkpoint is {found[1] if found else 'none'}")
                 return
             path = save_state(run_dir / "checkpoints", step, state, cfg)  # never delete it to rewrite it
-        if since_row is not None:  # once the checkpoint is whole: a point without its checkpoint is never read
-            write_text_atomically(run_dir / INTERRUPT_POINT, json.dumps({"env_steps": int(step), **since_row()}))
-        _say(f"interrupted at env step {step}: checkpoint {path}; continue with resume={run_dir}")
+        note = ""
+        if since_row is not None:  # inside the whole checkpoint: it goes with it (pruned, replaced, copied)
+            try:
+                write_text_atomically(Path(path) / INTERRUPT_POINT, json.dumps({"env_steps": int(step), **since_row}))
+            except Exception as err:  # noqa: BLE001 - the checkpoint itself is saved; a resume's first row then
+                note = (f" (its counts since the last row were not saved: {type(err).__name__}: {err}; the "  # counts
+                        f"resume's first row counts only what follows)")  # from the resume on
+        _say(f"interrupted at env step {step}: checkpoint {path}{note}; continue with resume={run_dir}")
     except Exception as e:  # noqa: BLE001 - the interrupt itself is what the caller re-raises
         found = checkpoint.latest(run_dir / "checkpoints")
         _say(f"interrupted: the state could not be saved ({type(e).__name__}: {e}); "
@@ -1029,14 +1033,17 @@ def save_on_interrupt(run_dir: Path, current: Callable[[], tuple[int, Any]], cfg
 INTERRUPT_POINT = "interrupted.json"
 
 
-def interrupt_point(run_dir: Path, step: int | None) -> dict:
-    """What the run in `run_dir` had counted since its last metrics row when it was interrupted at env step `step`
-    (`save_on_interrupt`'s `since_row`: `wall_s`, the run's clock then; on device `episodes_finished` and
-    `episode_return_sum`, the episodes ended since that row), so that a resume from the interrupt's checkpoint
-    writes the rows the run would have written uninterrupted; {} for a fresh run (`step` None), a resume from
-    another checkpoint (a periodic one: its row was written, nothing is pending) or an unreadable file."""
-    path = run_dir / INTERRUPT_POINT
-    if step is None or not path.exists():
+def interrupt_point(checkpoint_path: Path | None, step: int | None) -> dict:
+    """What the run had counted since its last metrics row when it was interrupted at env step `step`, read from
+    the interrupt's checkpoint at `checkpoint_path` (`save_on_interrupt`'s `since_row`: `wall_s`, the run's
+    clock then; on device `episodes_finished` and `episode_return_sum`, the episodes ended since that row), so
+    that a resume from it writes the rows the run would have written uninterrupted; {} for a fresh run (None),
+    a periodic checkpoint (its row was written: nothing is pending) or an unreadable file. Kept inside the
+    checkpoint, it belongs to that state alone: another history's checkpoint of the same step has none."""
+    if checkpoint_path is None or step is None:
+        return {}
+    path = Path(checkpoint_path) / INTERRUPT_POINT
+    if not path.exists():
         return {}
     try:
         point = json.loads(path.read_text())
@@ -1281,9 +1288,10 @@ def _tensorboard(path: Path, resumed_at: int | None = None):
 
 
 def last_wall_s(path: Path) -> float:
-    """The `wall_s` of a metrics CSV's last row (0 without one): where a resumed run's clock goes on from, so the
-    column (and the learning curve's wall-clock panel) never runs backwards; the time the run was stopped for
-    does not count."""
+    """The `wall_s` of a metrics CSV's last row (0 without one): where a resumed run's clock goes on from (unless
+    it resumes from an interrupt's checkpoint, which holds the clock of the interrupt: `interrupt_point`), so
+    the column (and the learning curve's wall-clock panel) never runs backwards; the time the run was stopped
+    for does not count."""
     if not path.exists():
         return 0.0
     with path.open(newline="") as f:
