@@ -983,9 +983,10 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         nonlocal phase, next_checkpoint, t_row
         finished = env_steps >= hc.total_env_steps or stop
         if lanes > 1:  # the mean over lanes, and each lane's own (lanes of their own settings: lane_hparams)
-            row = _scalars({k_: np.mean(np.asarray(v), axis=0) for k_, v in metrics.items()})
+            host = {k_: np.asarray(v) for k_, v in jax.device_get(metrics).items()}  # one transfer for all of them
+            row = _scalars({k_: np.mean(v, axis=0) for k_, v in host.items()})
             row.update({f"{name}_s{seeds[s]}": x for s in range(lanes)  # dropped_per_critic_0_s3, as eval's _s3
-                        for name, x in _scalars({k_: np.asarray(v)[s] for k_, v in metrics.items()}).items()})
+                        for name, x in _scalars({k_: v[s] for k_, v in host.items()}).items()})
         else:
             row = _scalars(metrics)
         row = {**row, "env_steps": env_steps, "updates": updates,
@@ -998,8 +999,8 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
         if lanes > 1:  # name the lanes where a loss went non-finite (the lanes' mean shows only that one did)
             from tqc_jax.run import NonFiniteError
 
-            for k_ in [k_ for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q") if k_ in metrics]:
-                values = np.asarray(metrics[k_], np.float64).reshape(lanes, -1)
+            for k_ in [k_ for k_ in ("critic_loss", "actor_loss", "alpha_loss", "mean_q") if k_ in host]:
+                values = host[k_].astype(np.float64).reshape(lanes, -1)
                 bad = [seeds[s] for s in range(lanes) if not np.all(np.isfinite(values[s]))]
                 if bad:
                     raise NonFiniteError(f"non-finite {k_} at env step {env_steps} in the lanes of seeds "
