@@ -935,6 +935,15 @@ def test_checkpoints_without_the_buffer_resume_and_load(tmp_path, monkeypatch):
     # it first refills as many env steps as the buffer held, 512 (16 iterations of 8 envs x 4 steps), without an
     # update, then updates in the other 16 iterations (4 each): not in all 32, as updating from an emptied buffer would
     assert before > 0 and gradient_steps() - before == 16 * 4
+    # the refill's episodes count in the next row: pendulum's 50-step episodes end in lockstep, whatever the
+    # actions, at vector steps 50, 100 and 150 (8 envs each), so the row at 1536 (vector step 192) has those that
+    # ended after the checkpoint at 512 (vector step 64): 100's and 150's, as rows 1024 and 1536 of the run
+    # uninterrupted do; without the refill's, 150's alone
+    rows = {int(r["env_steps"]): r for r in csv.DictReader((first / "metrics.csv").open())}
+    assert sorted(rows) == [512, 1536] and int(rows[1536]["episodes_finished"]) == 2 * 8
+    uninterrupted = run(tiny_cfg(tmp_path / "u", "checkpoint_buffer=false", "total_env_steps=1536"))
+    straight = {int(r["env_steps"]): r for r in csv.DictReader((uninterrupted / "metrics.csv").open())}
+    assert int(straight[1024]["episodes_finished"]) + int(straight[1536]["episodes_finished"]) == 2 * 8
     assert load_policy(first)(np.zeros(3, np.float32)).shape == (1,)
     # load_policy (and evaluate) read the agent and normaliser alone (no full restore), with the same actions
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)

@@ -79,8 +79,10 @@ def test_iteration_compiles_once_and_learns_after_learning_starts():
 def test_collect_is_the_iteration_without_its_updates():
     """trainer.collect (what a benchmark times as the env share) writes what the iteration writes, learns nothing."""
     cfg, trainer = scripted_trainer(learning_starts=0)
-    collected, _ = trainer.collect(trainer.init(jax.random.key(3)))
+    collected, counts = trainer.collect(trainer.init(jax.random.key(3)))
     full, metrics = trainer.iteration(trainer.init(jax.random.key(3)))
+    for name in ("episodes_finished", "episode_return_sum", "nonfinite_at"):  # the counts a row adds up
+        np.testing.assert_array_equal(counts[name], metrics[name])
     assert bool(metrics["learning"]) and int(full.agent.step) == cfg.updates_per_iteration
     assert int(collected.agent.step) == 0 and int(collected.env_steps) == cfg.env_steps_per_iteration
     for a, b in zip(jax.tree.leaves(buffer.view(collected.buffer)), jax.tree.leaves(buffer.view(full.buffer))):

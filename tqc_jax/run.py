@@ -503,10 +503,11 @@ def run(cfg: Any, name: str | None = None, on_run_dir: Callable[[Path], None] | 
             print(f"resume: the checkpoint holds no replay buffer; {refill_iterations * per_iteration:,} env steps "
                   f"refill it before updates resume (resume_refill_steps); a run resumed without its buffer does not "
                   f"go on as it was (README)", flush=True)
-            for _ in range(refill_iterations):
+            for _ in range(refill_iterations):  # their episodes count in the next row, as any iteration's do
                 interrupt.check()
-                state, nonfinite_at = trainer.collect(state)
-                watch.add(nonfinite_at)
+                state, collected = trainer.collect(state)
+                watch.add(collected["nonfinite_at"])
+                ended.append((collected["episodes_finished"], collected["episode_return_sum"]))
             start_iteration += refill_iterations
         for it in range(start_iteration, n_iterations):
             interrupt.check()  # between iterations, where `state` is whole

@@ -216,10 +216,10 @@ class Trainer(NamedTuple):
     evaluate: Callable[[AgentState, RunningStats, jax.Array], dict]  # jitted
     policy: Callable[[Any, RunningStats, jax.Array], jax.Array]  # deterministic obs -> action
     # jitted, state donated: the iteration without its updates (env steps, buffer write, normaliser) -> (state,
-    # where a reward / observation first went non-finite, as the iteration's `nonfinite_at`). A resume without
-    # its buffer refills it so (`tqc_jax.run`), and a benchmark times what stepping the envs costs; compiled
-    # only when called
-    collect: Callable[[TrainState], tuple[TrainState, jax.Array]] | None = None
+    # {nonfinite_at, episodes_finished, episode_return_sum}, as the iteration's metrics of those names). A resume
+    # without its buffer refills it so (`tqc_jax.run`), and a benchmark times what stepping the envs costs;
+    # compiled only when called
+    collect: Callable[[TrainState], tuple[TrainState, dict]] | None = None
 
 
 def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_episode_length: int = 1000,
@@ -413,9 +413,9 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             eval_length_min=jnp.min(length), eval_length_max=jnp.max(length),
         )
 
-    def collect_only(state: TrainState) -> tuple[TrainState, jax.Array]:
-        state, _, _, nonfinite_at = collect_steps(state)
-        return state, nonfinite_at
+    def collect_only(state: TrainState) -> tuple[TrainState, dict]:
+        state, n_done, return_sum, nonfinite_at = collect_steps(state)
+        return state, dict(nonfinite_at=nonfinite_at, episodes_finished=n_done.sum(), episode_return_sum=return_sum.sum())
 
     return Trainer(
         init=jax.jit(init),
