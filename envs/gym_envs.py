@@ -15,6 +15,7 @@ Named presets: `bipedal_walker`, `bipedal_walker_hardcore` and the MuJoCo v5 tas
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import numpy as np
@@ -189,6 +190,22 @@ class GymVectorEnv:
 
     def close(self) -> None:
         self.env.close()
+
+
+def time_limit(name: str, id: str | None = None, episode_length: Any = None, **kwargs: Any) -> int | None:
+    """The steps an episode of the env `make_gym(name, id=id, episode_length=episode_length)` would make may
+    last, read without making it (a sweep's pre-check): `episode_length` where it is a positive integer, else
+    the id's registered `max_episode_steps`; None where that is unknown here (no limit, an id or an
+    episode_length that `make_gym` refuses itself, gymnasium not installed)."""
+    if isinstance(episode_length, numbers.Integral) and not isinstance(episode_length, bool) and episode_length > 0:
+        return int(episode_length)
+    if episode_length is not None:
+        return None
+    try:
+        gym_id, _ = resolve(name, id)
+        return _gymnasium().registry[gym_id].max_episode_steps
+    except (ImportError, KeyError, ValueError):
+        return None
 
 
 def make_gym(name: str, num_envs: int, id: str | None = None, vectorization: str = "sync",

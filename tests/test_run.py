@@ -1305,6 +1305,14 @@ def test_a_sweep_with_a_bad_point_is_refused_before_its_first_job_naming_each_ba
         check_sweep(argv)
     with pytest.raises(SystemExit, match=r"job 1 \(env=gym env.id=Pendulum-v1 utd=-1\): utd=-1"):
         check_sweep(["-m", "env=gym", "env.id=Pendulum-v1", "utd=1,-1"])  # the host loop's config too
+    # the host loop's n_step beyond the episode's time limit, env.episode_length's or the id's own (200), known
+    # without an env: before, it failed only in its own job, after the points before it had trained
+    with pytest.raises(SystemExit, match=r"job 1 \(env=pendulum_v1 env.episode_length=2 n_step=3\): n_step=3 is "
+                                         r"invalid: must be <= the episode's time limit 2"):
+        check_sweep(["-m", "env=pendulum_v1", "env.episode_length=2", "n_step=1,3"])
+    with pytest.raises(SystemExit, match=r"1 invalid point\(s\) of 2.*\n  job 1 \(env=pendulum_v1 n_step=250\): "
+                                         r"n_step=250 is invalid: must be <= the episode's time limit 200"):
+        check_sweep(["-m", "env=pendulum_v1", "n_step=3,250"])
     check_sweep(["-m", "seed=0,1", "algo.n_dropped_per_critic=0,3"])
     check_sweep(["algo.n_dropped_per_critic=40"])  # no sweep: the run itself refuses it
     assert sweep_points(["seed=0,1"]) is None and sweep_points(["-m", "seed=range(0,200)", "utd=1,2"]) is None
@@ -1989,3 +1997,22 @@ def test_keep_checkpoints_keeps_the_newest_k(tmp_path):
     with pytest.raises(ValueError, match=r"keep_checkpoints=0 is invalid: must be null \(keep every checkpoint\)"):
         run(tiny_cfg(tmp_path / "k0", "keep_checkpoints=0"))
     assert not (tmp_path / "k0").exists()
+
+
+def test_an_n_step_run_evaluates_with_episodes_shorter_than_its_n_step(tmp_path):
+    """`evaluate(episode_length=2)` of n_step=3 runs, on device and host: n_step is a training setting, checked
+    against the training episodes only (before, both loops refused the evaluation by the n_step check)."""
+    from hydra import compose, initialize_config_dir
+
+    from tqc_jax.evaluate import evaluate
+
+    device = run(tiny_cfg(tmp_path / "d", "n_step=3", "total_env_steps=256", "eval_every=256", "checkpoint_every=256"))
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        host = run(compose("config", overrides=[
+            "env=gym", "env.id=Pendulum-v1", "num_envs=1", "algo.n_critics=2", "algo.n_quantiles=5",
+            "algo.critic_hidden=[16,16]", "algo.actor_hidden=[16,16]", "eval_envs=1", "batch_size=16", "n_step=3",
+            "total_env_steps=40", "warmup_steps=20", "eval_every=1000", "checkpoint_every=40",
+            f"run_dir={tmp_path / 'h'}", "progress=false"]))
+    for run_dir in (device, host):
+        short = evaluate(run_dir, episodes=2, episode_length=2)
+        assert (short["episode_length"], short["eval_length_max"]) == (2, 2)

@@ -33,7 +33,8 @@ Metrics = dict[str, jax.Array]
 
 
 class Transition(NamedTuple):
-    """One or many transitions; `discount` is 0 at a true termination and 1 at a time-limit truncation."""
+    """One or many transitions; `discount` multiplies γ in the target: 0 at a true termination, 1 where the episode
+    goes on or was truncated by its time limit; for a k-step return (`n_step`), γ^(k−1) × not-terminated."""
 
     obs: jax.Array  # (..., obs_size)
     action: jax.Array  # (..., action_size), in [-1, 1]

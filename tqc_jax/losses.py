@@ -86,7 +86,8 @@ def soft_td_target(
     reward: jax.Array, discount: jax.Array, gamma: Numeric, next_values: jax.Array, alpha: Numeric,
     next_log_prob: jax.Array,
 ) -> jax.Array:
-    """y = r + γ·discount·(z − α log π(a'|s')); discount is 0 at terminations, 1 at truncations.
+    """y = r + γ·discount·(z − α log π(a'|s')); discount is 0 at terminations, 1 at truncations (γ^(k−1) ×
+    not-terminated for a k-step return, whose r is then the k rewards' discounted sum).
 
     reward, discount, next_log_prob: (B,); next_values: (B, K) atoms or (B, 1) a Q-value.
     """

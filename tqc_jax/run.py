@@ -98,10 +98,12 @@ def algorithm(cfg: dict) -> tuple[Any, Callable]:
         raise ValueError(f"algo.{err}") from None
 
 
-def loop_configs(cfg: Any) -> tuple[Any, Callable, Any]:
+def loop_configs(cfg: Any, training: bool = True) -> tuple[Any, Callable, Any]:
     """What `build` checks and makes before any env or program: (the algo config, its make_agent, the loop's
     config: TrainConfig on device, HostConfig for gymnasium), each bad value named. A sweep (`-m`) runs this,
-    with `check_run_settings`, on every point before its first job (`check_sweep`)."""
+    with `check_run_settings`, on every point before its first job (`check_sweep`). `training=False` (a finished
+    run loaded to evaluate, perhaps with episodes of another length): what only training needs goes unchecked
+    (n_step against the episode's length)."""
     cfg = _as_dict(cfg)
     envs.check_name(cfg["env"]["name"])  # before either loop's settings: a typo must not be blamed on them
     eval_envs = cfg.get("eval_envs", 16)
@@ -119,6 +121,9 @@ def loop_configs(cfg: Any) -> tuple[Any, Callable, Any]:
         host_fields = {f.name for f in dataclasses.fields(HostConfig)}
         host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
         host_loop.check_lane_hparams(host_cfg, algo_cfg)
+        limit = gym_envs.time_limit(env_cfg["name"], env_cfg.get("id"), env_cfg.get("episode_length"))
+        if training and limit is not None and host_cfg.n_step > limit:  # known without an env (a sweep's points)
+            raise _n_step_beyond_limit(host_cfg.n_step, limit)
         return algo_cfg, make_agent, host_cfg
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -128,7 +133,7 @@ def loop_configs(cfg: Any) -> tuple[Any, Callable, Any]:
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"env.{key}={value!r} is invalid: must be an integer >= 1")
     agent_steps = -(-env_cfg["episode_length"] // env_cfg.get("action_repeat", 1))  # as EpisodeWrapper counts
-    if train_cfg.n_step > agent_steps:
+    if training and train_cfg.n_step > agent_steps:
         raise ValueError(f"n_step={train_cfg.n_step} is invalid: must be <= the {agent_steps} agent steps of an "
                          f"episode (env.episode_length={env_cfg['episode_length']} simulator steps, env.action_repeat="
                          f"{env_cfg.get('action_repeat', 1)}): a return cannot span more steps than an episode has")
@@ -141,7 +146,7 @@ def build(cfg: Any, train_env: bool = True):
     num_seeds simulators (processes where async), is not made, and None comes back in its place; an
     on-device env is made either way (it allocates nothing until reset, and its shapes are the state's)."""
     cfg = _as_dict(cfg)
-    algo_cfg, make_agent, train_cfg = loop_configs(cfg)
+    algo_cfg, make_agent, train_cfg = loop_configs(cfg, training=train_env)
     env_cfg = cfg["env"]
     eval_envs = cfg.get("eval_envs", 16)
     if gym_envs.is_gym(env_cfg["name"]):
@@ -218,6 +223,11 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
                              + hint)
 
 
+def _n_step_beyond_limit(n_step: int, limit: int) -> ValueError:
+    return ValueError(f"n_step={n_step} is invalid: must be <= the episode's time limit {limit} "
+                      "(env.episode_length, else the gymnasium id's max_episode_steps)")
+
+
 def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig, train_env: bool = True):
     """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
     Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
@@ -229,10 +239,9 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig,
         print(f"note: env.id={eval_env.env_id!r} has no time limit (max_episode_steps None) and env.episode_length is "
               "null: each evaluation waits for every eval env's episode to end, which a policy that never "
               "terminates never does; set env.episode_length=N to truncate (bootstrapped) after N steps", flush=True)
-    elif host_cfg.n_step > limit:
+    elif train_env and host_cfg.n_step > limit:
         eval_env.close()
-        raise ValueError(f"n_step={host_cfg.n_step} is invalid: must be <= the episode's time limit {limit} "
-                         "(env.episode_length, else the gymnasium id's max_episode_steps)")
+        raise _n_step_beyond_limit(host_cfg.n_step, limit)
     env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg) \
         if train_env else None
     agent = make_agent(algo_cfg, eval_env.observation_size, eval_env.action_size)
