@@ -24,7 +24,8 @@ def collect(key, n):
     return Transition(obs, action, reward, discount=jnp.zeros(n), next_obs=obs)
 
 
-def main(seeds: int = 4, iterations: int = 30, utd: int = 50, batch_size: int = 128) -> jax.Array:
+def make(utd: int = 50, batch_size: int = 128, capacity: int = 10_000):
+    """(the agent, a seed's init: key -> (agent state, buffer, key), the jitted iteration of all seeds at once)."""
     cfg = TQCConfig(
         n_critics=3, n_quantiles=10, n_dropped_per_critic=0, critic_hidden=(64, 64), actor_hidden=(64, 64),
         autotune_alpha=False, init_alpha=0.01, actor_lr=1e-3, critic_lr=1e-3,
@@ -34,20 +35,25 @@ def main(seeds: int = 4, iterations: int = 30, utd: int = 50, batch_size: int = 
 
     def init(key):
         agent_key, buffer_key = jax.random.split(key)
-        return tqc.init(agent_key), buffer.init(10_000, example), buffer_key
+        return tqc.init(agent_key), buffer.init(capacity, example), buffer_key
 
-    @jax.jit
     def iteration(agent_state, buffer_state, key):
-        """Collect 256 transitions, then `utd` gradient steps on one (utd, batch) sample: one program."""
+        """Collect 256 transitions, then `utd` gradient steps on one (utd, batch) sample."""
         key, collect_key, sample_key = jax.random.split(key, 3)
         buffer_state = buffer.add(buffer_state, collect(collect_key, 256))
         batches = buffer.sample(buffer_state, sample_key, (utd, batch_size))
         agent_state, metrics = jax.lax.scan(tqc.update_fn, agent_state, batches)
         return agent_state, buffer_state, key, jax.tree.map(lambda m: m[-1], metrics)
 
+    # one compiled program trains every seed: jit outermost, so that the agent states and the buffers are donated
+    # and updated in place (a jit inside the vmap cannot donate: it would copy every buffer every iteration)
+    return tqc, init, jax.jit(jax.vmap(iteration), donate_argnums=(0, 1))
+
+
+def main(seeds: int = 4, iterations: int = 30, utd: int = 50, batch_size: int = 128) -> jax.Array:
+    tqc, init, step = make(utd, batch_size)
     seed_keys = jax.random.split(jax.random.key(42), seeds)
     agent_state, buffer_state, key = jax.vmap(init)(seed_keys)
-    step = jax.vmap(iteration)  # one compiled program trains every seed
     for i in range(iterations):
         agent_state, buffer_state, key, metrics = step(agent_state, buffer_state, key)
         if i % 5 == 4 or i == iterations - 1:

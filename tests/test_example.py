@@ -17,3 +17,20 @@ def test_embedding_example_runs_and_seeds_differ(capsys):
     # the untrained deterministic action is about 0: |a*| = 0.58 away; learning closes most of that
     assert (error < 0.1).all()
     assert "iteration 30" in capsys.readouterr().out
+
+
+def test_the_examples_iteration_updates_the_states_and_buffers_in_place():
+    """`make`'s step is jit(vmap(iteration)) with the agent states and the buffers donated: the arrays passed in
+    are consumed (a jit inside the vmap cannot donate, and would copy every buffer every iteration)."""
+    import jax
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "embed_update.py"
+    spec = importlib.util.spec_from_file_location("embed_update", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    _, init, step = example.make(utd=2, batch_size=8, capacity=512)
+    agent_state, buffer_state, key = jax.vmap(init)(jax.random.split(jax.random.key(0), 2))
+    before = jax.tree.leaves((agent_state, buffer_state))
+    agent_state, buffer_state, key, _ = step(agent_state, buffer_state, key)
+    assert all(leaf.is_deleted() for leaf in before)
+    assert int(buffer_state.size[0]) == 256 and not any(leaf.is_deleted() for leaf in jax.tree.leaves(buffer_state))
