@@ -50,6 +50,8 @@ def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
         if not cfg.truncate_actor:
             return jnp.mean(atoms, axis=(1, 2))
         truncation = losses.truncate_pooled_atoms(atoms, hp.n_dropped_per_critic)
+        if truncation.mask is None:  # a Python int drop count (static): exactly the kept atoms came back
+            return jnp.mean(truncation.atoms, axis=-1)
         weights = truncation.mask.astype(atoms.dtype)  # (N·M,)
         return jnp.sum(truncation.atoms * weights, axis=-1) / jnp.maximum(jnp.sum(weights), 1.0)
 
