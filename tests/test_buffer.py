@@ -173,3 +173,12 @@ def test_numpy_sizes_and_a_stacked_buffers_capacity(key):
     assert buffer.sample(state, key, (np.int64(2), 3)).obs.shape == (2, 3, 3)
     stacked = jax.vmap(lambda _: buffer.init(5, EXAMPLE))(jnp.arange(2))  # one buffer per seed
     assert stacked.data.shape[:2] == (2, 5) and stacked.capacity == 5
+    # a stack of buffers passed where one is expected (vmap forgotten): named as that, not as a row of the wrong
+    # width (the capacity was reported as the row size) or a bare TypeError from the sample's size check
+    for call in (lambda: buffer.add(stacked, transitions([1, 2])), lambda: buffer.sample(stacked, key, 4),
+                 lambda: buffer.add_rows(stacked, jnp.zeros((2, stacked.data.shape[-1])))):
+        with pytest.raises(ValueError, match=r"buffer\.(add|sample) takes one buffer; this state is a stack of shape "
+                                             r"\(2,\) of them \(data \(2, 5, 10\): a vmapped init\?\)"):
+            call()
+    both = jax.vmap(buffer.add)(stacked, jax.tree.map(lambda x: jnp.stack([x, x]), transitions([1, 2])))
+    assert both.size.tolist() == [2, 2]  # vmapped, as the message says

@@ -77,6 +77,13 @@ def _to_rows(state: BufferState, transitions: Any) -> jax.Array:
     return jnp.concatenate(columns, axis=1)  # (n, row_size)
 
 
+def _check_one_buffer(state: BufferState, name: str) -> None:
+    """Refuse a stack of buffers (a vmapped `init`: one per seed) where one is expected, naming the fix."""
+    if state.data.ndim != 2:
+        raise ValueError(f"buffer.{name} takes one buffer; this state is a stack of shape {tuple(state.data.shape[:-2])} "
+                         f"of them (data {tuple(state.data.shape)}: a vmapped init?): vmap buffer.{name} over it too")
+
+
 def add(state: BufferState, transitions: Any, mask: jax.Array | None = None) -> BufferState:
     """Write n transitions (leading axis n) at rows (ptr + i) % capacity; n > capacity keeps the newest.
 
@@ -84,14 +91,16 @@ def add(state: BufferState, transitions: Any, mask: jax.Array | None = None) -> 
     (the shape stays static: masked-out rows are scattered out of bounds and dropped). The host loop
     uses it to skip the reset steps of gymnasium's next-step auto-reset.
     """
+    _check_one_buffer(state, "add")
     return add_rows(state, _to_rows(state, transitions), mask)
 
 
 def add_rows(state: BufferState, rows: jax.Array, mask: jax.Array | None = None) -> BufferState:
     """`add` for transitions already flattened to rows (n, row_size), e.g. one host→device transfer."""
+    _check_one_buffer(state, "add")
     rows = jnp.asarray(rows, state.data.dtype)
-    if rows.ndim != 2 or rows.shape[1] != state.data.shape[1]:
-        raise ValueError(f"rows have shape {rows.shape}; the buffer expects (n, {state.data.shape[1]})")
+    if rows.ndim != 2 or rows.shape[1] != state.data.shape[-1]:
+        raise ValueError(f"rows have shape {rows.shape}; the buffer expects (n, {state.data.shape[-1]})")
     n, capacity = rows.shape[0], state.capacity
     if n == 0:
         return state
@@ -152,6 +161,7 @@ def sample(state: BufferState, key: jax.Array, shape: tuple[int, ...] | int) -> 
 
     Outside `jit`, an empty buffer raises; inside, its samples are NaN so the failure is not silent.
     """
+    _check_one_buffer(state, "sample")
     shape = (int(shape),) if isinstance(shape, (int, np.integer)) else tuple(int(s) for s in shape)
     try:
         empty = int(state.size) == 0
