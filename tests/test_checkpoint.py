@@ -22,6 +22,42 @@ def test_round_trip_with_keys_and_zero_size_leaves(tmp_path):
     assert checkpoint.latest(tmp_path / "ck") == (5, path)
     with pytest.raises(ValueError, match="does not match the template state"):
         checkpoint.restore(path, dict(template, extra=jnp.ones(2)))
+    # an abstract template (shapes alone, as restore_part takes) and NumPy / number leaves give the same state
+    for other in (jax.eval_shape(lambda: template), dict(template, w=np.zeros((2, 3)), nested=(np.ones(0), 0))):
+        again = checkpoint.restore(path, other)
+        np.testing.assert_array_equal(again["w"], state["w"])
+        assert int(again["nested"][1]) == 7 and again["empty"].shape == (0, 4)
+        np.testing.assert_array_equal(jax.random.key_data(again["key"]), jax.random.key_data(state["key"]))
+
+
+def test_a_state_sharded_over_devices_is_restored_sharded_as_its_template(tmp_path):
+    """A seed axis sharded over 2 (forced CPU) devices: `restore` places each array as its template leaf is (it
+    used to hand back every array on device 0)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import jax, jax.numpy as jnp, numpy as np
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+        from tqc_jax import checkpoint
+        assert jax.device_count() == 2
+        seeds = NamedSharding(Mesh(np.array(jax.devices()), ("seed",)), P("seed"))
+        state = {{"w": jax.device_put(jnp.arange(8.0).reshape(2, 4), seeds),
+                  "key": jax.device_put(jax.random.split(jax.random.key(1), 2), seeds)}}
+        path = checkpoint.save({str(tmp_path / "ck")!r}, 1, state)
+        concrete = {{"w": jnp.zeros_like(state["w"]), "key": jax.device_put(jax.random.split(jax.random.key(0), 2), seeds)}}
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+        for template in (concrete, abstract):
+            back = checkpoint.restore(path, template)
+            assert back["w"].sharding == seeds and back["key"].sharding == seeds, (back["w"].sharding, back["key"].sharding)
+            np.testing.assert_array_equal(back["w"], state["w"])
+            np.testing.assert_array_equal(jax.random.key_data(back["key"]), jax.random.key_data(state["key"]))
+        print("ok")
+    """)
+    env = dict(__import__("os").environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-3000:]
 
 
 def test_a_part_of_the_state_is_read_alone_from_an_abstract_template(tmp_path):

@@ -54,10 +54,13 @@ def remove_partial_saves(directory: str | Path) -> None:
 
 
 def restore(path: str | Path, template: Any) -> Any:
-    """Read a checkpoint written by `save` into the structure (and key types) of `template`."""
+    """Read a checkpoint written by `save` into the structure (and key types) of `template`, concrete or abstract
+    (`jax.eval_shape(init, key)`); each array is placed as its template leaf is (its sharding, where it has one:
+    a state sharded over devices comes back sharded so)."""
     leaves, treedef = jax.tree.flatten(template)
-    raw = [jax.random.key_data(x) if _is_key(x) else jnp.asarray(x) for x in leaves]
-    abstract = {f"{i:05d}": jax.ShapeDtypeStruct(np.shape(r), r.dtype) for i, r in enumerate(raw) if r.size > 0}
+    leaves = [x if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) else jnp.asarray(x) for x in leaves]  # NumPy, numbers
+    raw = _raw_specs(leaves)
+    abstract = {f"{i:05d}": spec for i, spec in raw.items() if np.prod(spec.shape) > 0}
     try:
         flat = ocp.StandardCheckpointer().restore(Path(path).resolve(), abstract)
     except ValueError as err:  # another structure: a state of another config, env or algorithm
@@ -71,8 +74,10 @@ def restore(path: str | Path, template: Any) -> Any:
                              "num_envs or num_seeds)")
     restored = []
     for i, x in enumerate(leaves):
-        value = jnp.asarray(flat[f"{i:05d}"]) if raw[i].size > 0 else jnp.zeros(raw[i].shape, raw[i].dtype)
-        restored.append(jax.random.wrap_key_data(value, impl=jax.random.key_impl(x)) if _is_key(x) else value)
+        value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in abstract else jnp.zeros(raw[i].shape, raw[i].dtype)
+        value = jax.random.wrap_key_data(value, impl=_key_impl(x)) if _is_key(x) else value
+        sharding = getattr(x, "sharding", None)
+        restored.append(value if sharding is None else jax.device_put(value, sharding))
     return jax.tree.unflatten(treedef, restored)
 
 
