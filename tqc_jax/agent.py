@@ -273,7 +273,9 @@ def make_agent(
         updates, then one with the actor, and no `lax.cond`. That is update_fn's rule when `state.step` is a
         multiple of d at the start, as in the trainers (each call takes the same k updates from step 0), and
         under a `vmap` over lanes (where update_fn's cond becomes a select that runs both branches) the
-        critic-only updates still skip the actor's work; otherwise update_fn is scanned as it is."""
+        critic-only updates still skip the actor's work. Where k is not a multiple of d, update_fn is scanned as it
+        is. The grouping does not look at `state.step` (traced under jit): started at a step that is not a
+        multiple of d, it steps the actor at other updates than update_fn's scan would. `unroll` is static."""
         k = jax.tree.leaves(batches)[0].shape[0]
         if d == 1 or k % d:
             return jax.lax.scan(update_fn, state, batches, unroll=max(1, min(unroll, k)))
