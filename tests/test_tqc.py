@@ -297,6 +297,10 @@ def test_hparams_of_the_wrong_algorithm_are_refused(key):
     tqc = agent_for(tiny_tqc())
     with pytest.raises(ValueError, match="hparams must have the fields"):
         tqc.init(key, tqc.hparams._replace(n_dropped_per_critic=None))
+    # under vmap too, naming what was given (its structure), not printing tracers
+    with pytest.raises(ValueError, match=r"got a dict of structure PyTreeDef\(\{'gamma': \*\}\)") as caught:
+        jax.vmap(tqc.init)(jax.random.split(key, 2), {"gamma": jnp.full(2, 0.9)})
+    assert "Tracer" not in str(caught.value)
 
 
 def test_not_a_transition_is_a_clear_error(key):

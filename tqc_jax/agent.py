@@ -163,7 +163,7 @@ def make_agent(
         if jax.tree.structure(hp) != jax.tree.structure(defaults):
             raise ValueError(
                 f"hparams must have the fields of this agent's defaults {defaults} (start from "
-                f"agent.hparams._replace(...)); got {hp}"
+                f"agent.hparams._replace(...)); got a {type(hp).__name__} of structure {jax.tree.structure(hp)}"
             )
         hp = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), hp)
         return AgentState(
