@@ -45,8 +45,8 @@ def make(utd: int = 50, batch_size: int = 128, capacity: int = 10_000):
         agent_state, metrics = jax.lax.scan(tqc.update_fn, agent_state, batches)
         return agent_state, buffer_state, key, jax.tree.map(lambda m: m[-1], metrics)
 
-    # one compiled program trains every seed: jit outermost, so that the agent states and the buffers are donated
-    # and updated in place (a jit inside the vmap cannot donate: it would copy every buffer every iteration)
+    # one compiled program trains every seed (jit outside the vmap); the agent states and the buffers are donated,
+    # so they are updated in place (without donation every call would copy every seed's buffer)
     return tqc, init, jax.jit(jax.vmap(iteration), donate_argnums=(0, 1))
 
 

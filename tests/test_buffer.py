@@ -175,10 +175,12 @@ def test_numpy_sizes_and_a_stacked_buffers_capacity(key):
     assert stacked.data.shape[:2] == (2, 5) and stacked.capacity == 5
     # a stack of buffers passed where one is expected (vmap forgotten): named as that, not as a row of the wrong
     # width (the capacity was reported as the row size) or a bare TypeError from the sample's size check
-    for call in (lambda: buffer.add(stacked, transitions([1, 2])), lambda: buffer.sample(stacked, key, 4),
-                 lambda: buffer.add_rows(stacked, jnp.zeros((2, stacked.data.shape[-1])))):
-        with pytest.raises(ValueError, match=r"buffer\.(add|sample) takes one buffer; this state is a stack of shape "
-                                             r"\(2,\) of them \(data \(2, 5, 10\): a vmapped init\?\)"):
+    for name, call in (("add", lambda: buffer.add(stacked, transitions([1, 2]))),
+                       ("sample", lambda: buffer.sample(stacked, key, 4)),
+                       ("add_rows", lambda: buffer.add_rows(stacked, jnp.zeros((2, stacked.data.shape[-1]))))):
+        with pytest.raises(ValueError, match=r"buffer\.(add|sample|add_rows) takes one buffer; this state is a stack of shape "
+                                             r"\(2,\) of them \(data \(2, 5, 10\): a vmapped init\?\)") as caught:
             call()
+        assert str(caught.value).startswith(f"buffer.{name} takes")
     both = jax.vmap(buffer.add)(stacked, jax.tree.map(lambda x: jnp.stack([x, x]), transitions([1, 2])))
     assert both.size.tolist() == [2, 2]  # vmapped, as the message says

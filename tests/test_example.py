@@ -21,7 +21,7 @@ def test_embedding_example_runs_and_seeds_differ(capsys):
 
 def test_the_examples_iteration_updates_the_states_and_buffers_in_place():
     """`make`'s step is jit(vmap(iteration)) with the agent states and the buffers donated: the arrays passed in
-    are consumed (a jit inside the vmap cannot donate, and would copy every buffer every iteration)."""
+    are consumed (without donation, as the README's snippet was, every call copied every seed's buffer)."""
     import jax
 
     path = Path(__file__).resolve().parents[1] / "examples" / "embed_update.py"

@@ -97,7 +97,7 @@ def add(state: BufferState, transitions: Any, mask: jax.Array | None = None) -> 
 
 def add_rows(state: BufferState, rows: jax.Array, mask: jax.Array | None = None) -> BufferState:
     """`add` for transitions already flattened to rows (n, row_size), e.g. one host→device transfer."""
-    _check_one_buffer(state, "add")
+    _check_one_buffer(state, "add_rows")
     rows = jnp.asarray(rows, state.data.dtype)
     if rows.ndim != 2 or rows.shape[1] != state.data.shape[-1]:
         raise ValueError(f"rows have shape {rows.shape}; the buffer expects (n, {state.data.shape[-1]})")

@@ -55,8 +55,9 @@ def remove_partial_saves(directory: str | Path) -> None:
 
 def restore(path: str | Path, template: Any) -> Any:
     """Read a checkpoint written by `save` into the structure (and key types) of `template`, concrete or abstract
-    (`jax.eval_shape(init, key)`); each array is placed as its template leaf is (its sharding, where it has one:
-    a state sharded over devices comes back sharded so)."""
+    (`jax.eval_shape(init, key)`). An array whose template leaf is sharded over several devices comes back with
+    that sharding (it is read onto the default device first, then spread); the others are placed as before, on
+    the default device and not committed to it."""
     leaves, treedef = jax.tree.flatten(template)
     leaves = [x if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) else jnp.asarray(x) for x in leaves]  # NumPy, numbers
     raw = _raw_specs(leaves)
@@ -77,7 +78,8 @@ def restore(path: str | Path, template: Any) -> Any:
         value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in abstract else jnp.zeros(raw[i].shape, raw[i].dtype)
         value = jax.random.wrap_key_data(value, impl=_key_impl(x)) if _is_key(x) else value
         sharding = getattr(x, "sharding", None)
-        restored.append(value if sharding is None else jax.device_put(value, sharding))
+        spread = sharding is not None and len(sharding.device_set) > 1  # one device: left uncommitted, as before
+        restored.append(jax.device_put(value, sharding) if spread else value)
     return jax.tree.unflatten(treedef, restored)
 
 
