@@ -51,6 +51,7 @@ def test_a_state_sharded_over_devices_is_restored_sharded_as_its_template(tmp_pa
         for template in (concrete, abstract):
             back = checkpoint.restore(path, template)
             assert back["w"].sharding == seeds and back["key"].sharding == seeds, (back["w"].sharding, back["key"].sharding)
+            assert [s.data.shape for s in back["w"].addressable_shards] == [(1, 4), (1, 4)]
             np.testing.assert_array_equal(back["w"], state["w"])
             np.testing.assert_array_equal(jax.random.key_data(back["key"]), jax.random.key_data(state["key"]))
         # a template on one device: the result is not committed to it (a jit beside an array on device 1 runs)

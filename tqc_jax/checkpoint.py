@@ -56,12 +56,15 @@ def remove_partial_saves(directory: str | Path) -> None:
 def restore(path: str | Path, template: Any) -> Any:
     """Read a checkpoint written by `save` into the structure (and key types) of `template`, concrete or abstract
     (`jax.eval_shape(init, key)`). An array whose template leaf is sharded over several devices comes back with
-    that sharding (it is read onto the default device first, then spread); the others are placed as before, on
-    the default device and not committed to it."""
+    that sharding (read straight into its shards where it is a NamedSharding, so no device holds the whole array);
+    the others are placed as before, on the default device and not committed to it."""
     leaves, treedef = jax.tree.flatten(template)
     leaves = [x if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)) else jnp.asarray(x) for x in leaves]  # NumPy, numbers
+    shardings = [_spread(x) for x in leaves]
     raw = _raw_specs(leaves)
-    abstract = {f"{i:05d}": spec for i, spec in raw.items() if np.prod(spec.shape) > 0}
+    abstract = {f"{i:05d}": spec if not isinstance(shardings[i], jax.sharding.NamedSharding) else  # a key's raw data:
+                jax.ShapeDtypeStruct(spec.shape, spec.dtype, sharding=shardings[i])  # its last axis unsharded
+                for i, spec in raw.items() if np.prod(spec.shape) > 0}
     try:
         flat = ocp.StandardCheckpointer().restore(Path(path).resolve(), abstract)
     except ValueError as err:  # another structure: a state of another config, env or algorithm
@@ -77,10 +80,15 @@ def restore(path: str | Path, template: Any) -> Any:
     for i, x in enumerate(leaves):
         value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in abstract else jnp.zeros(raw[i].shape, raw[i].dtype)
         value = jax.random.wrap_key_data(value, impl=_key_impl(x)) if _is_key(x) else value
-        sharding = getattr(x, "sharding", None)
-        spread = sharding is not None and len(sharding.device_set) > 1  # one device: left uncommitted, as before
-        restored.append(jax.device_put(value, sharding) if spread else value)
+        restored.append(value if shardings[i] is None else jax.device_put(value, shardings[i]))  # in place: a no-op
     return jax.tree.unflatten(treedef, restored)
+
+
+def _spread(leaf: Any) -> Any:
+    """A template leaf's sharding where it spans several devices, else None (one device: the array is left
+    uncommitted on the default one, as `jnp.asarray` places it)."""
+    sharding = getattr(leaf, "sharding", None)
+    return sharding if sharding is not None and len(sharding.device_set) > 1 else None
 
 
 def _key_impl(leaf: Any) -> Any:
