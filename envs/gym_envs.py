@@ -193,10 +193,10 @@ class GymVectorEnv:
 
 
 def time_limit(name: str, id: str | None = None, episode_length: Any = None, **kwargs: Any) -> int | None:
-    """The steps an episode of the env `make_gym(name, id=id, episode_length=episode_length)` would make may
-    last, read without making it (a sweep's pre-check): `episode_length` where it is a positive integer, else
-    the id's registered `max_episode_steps`; None where that is unknown here (no limit, an id or an
-    episode_length that `make_gym` refuses itself, gymnasium not installed)."""
+    """How many steps an episode of `make_gym(name, id=id, episode_length=episode_length)` may last, read
+    without making the env (a sweep's pre-check): `episode_length` where it is a positive integer, else the id's
+    registered `max_episode_steps`; None where that is unknown here (the id sets no limit; an id or an
+    episode_length that `make_gym` refuses itself; gymnasium not installed). Other options are ignored."""
     if isinstance(episode_length, numbers.Integral) and not isinstance(episode_length, bool) and episode_length > 0:
         return int(episode_length)
     if episode_length is not None:
