@@ -1731,6 +1731,26 @@ def test_a_non_finite_reset_observation_stops_the_run_before_it_is_stored(tmp_pa
     assert not (tmp_path / "nanreset" / "checkpoints").exists() or not any((tmp_path / "nanreset" / "checkpoints").iterdir())
 
 
+def test_a_non_finite_reset_observation_of_the_eval_env_stops_the_evaluation_by_name(tmp_path):
+    """The eval env's reset is checked as the training env's is; before, its NaN observation went to the policy and
+    the evaluation's returns were whatever the NaN actions gave."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax.host_loop import evaluate
+    from tqc_jax.run import NonFiniteError, build, close_envs, initial_key
+
+    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_eval", "env.id=TqcNanOnSeededReset-v0", "env.episode_length=5"),
+                                 resolve=True)
+    trainer, host_cfg, _ = build(cfg, train_env=False)
+    try:
+        state = trainer.init(initial_key(host_cfg))
+        with pytest.raises(NonFiniteError, match=r"^non-finite observation from the eval env's reset \(eval envs "
+                                                 r"\[0, 1\] of 2\); the evaluation stopped$"):
+            evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
+    finally:
+        close_envs(trainer)
+
+
 def test_an_id_without_a_time_limit_is_said_at_start(tmp_path, capsys):
     """An evaluation runs each eval env's episode to its end, which an env with no time limit may never reach."""
     run(_cfg(tmp_path, "nolimit", "env.id=TqcSeededReturns-v0", "total_env_steps=8", "eval_every=100",

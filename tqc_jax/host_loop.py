@@ -675,8 +675,15 @@ class NStepPacker:
 
 def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats,
              seed: int | list[int]) -> dict:
-    """One episode per eval env with the deterministic policy: return and length statistics."""
+    """One episode per eval env with the deterministic policy: return and length statistics. A non-finite
+    observation from the reset stops it by name (NonFiniteError; in a run, after its row, as any failed evaluation)."""
     obs = eval_env.reset(seed=seed)
+    finite = np.isfinite(obs).reshape(len(obs), -1).all(axis=1)
+    if not finite.all():
+        from tqc_jax.run import NonFiniteError
+
+        raise NonFiniteError(f"non-finite observation from the eval env's reset (eval envs "
+                             f"{np.flatnonzero(~finite).tolist()} of {len(obs)}); the evaluation stopped")
     n = eval_env.num_envs
     returns, lengths = np.full(n, np.nan), np.zeros(n)
     done = np.zeros(n, bool)
