@@ -123,7 +123,8 @@ def loop_configs(cfg: Any, training: bool = True) -> tuple[Any, Callable, Any]:
         host_loop.check_lane_hparams(host_cfg, algo_cfg)
         limit = gym_envs.time_limit(env_cfg["name"], env_cfg.get("id"), env_cfg.get("episode_length"))
         if training and limit is not None and host_cfg.n_step > limit:  # known without an env (a sweep's points)
-            raise _n_step_beyond_limit(host_cfg.n_step, limit)
+            raise ValueError(f"n_step={host_cfg.n_step} is invalid: must be <= the episode's time limit {limit} "
+                             "(env.episode_length, else the gymnasium id's max_episode_steps)")
         return algo_cfg, make_agent, host_cfg
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -223,11 +224,6 @@ def _refuse_other_loops_keys(cfg: dict, other: type, this: type, where: str) -> 
                              + hint)
 
 
-def _n_step_beyond_limit(n_step: int, limit: int) -> ValueError:
-    return ValueError(f"n_step={n_step} is invalid: must be <= the episode's time limit {limit} "
-                      "(env.episode_length, else the gymnasium id's max_episode_steps)")
-
-
 def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig, train_env: bool = True):
     """The gymnasium host loop's (trainer, config, env); the trainer carries its eval env's evaluate.
     Without `train_env` the env is None; the sizes are the eval env's (the same id and options)."""
@@ -239,9 +235,6 @@ def _build_host(cfg: dict, algo_cfg: Any, make_agent: Any, host_cfg: HostConfig,
         print(f"note: env.id={eval_env.env_id!r} has no time limit (max_episode_steps None) and env.episode_length is "
               "null: each evaluation waits for every eval env's episode to end, which a policy that never "
               "terminates never does; set env.episode_length=N to truncate (bootstrapped) after N steps", flush=True)
-    elif train_env and host_cfg.n_step > limit:
-        eval_env.close()
-        raise _n_step_beyond_limit(host_cfg.n_step, limit)
     env = gym_envs.make_gym(name, host_cfg.num_envs * host_cfg.num_seeds, seed=host_cfg.seed, **env_cfg) \
         if train_env else None
     agent = make_agent(algo_cfg, eval_env.observation_size, eval_env.action_size)
