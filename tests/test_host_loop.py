@@ -1751,6 +1751,54 @@ def test_a_non_finite_reset_observation_of_the_eval_env_stops_the_evaluation_by_
         close_envs(trainer)
 
 
+class NanAtStep(gym.Env):
+    """Observations of 1 and rewards of 1; at step 2 of an episode the observation is NaN (`reward=True`: the
+    reward instead)."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, reward=False):
+        self.reward = reward
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.ones(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        nan = self.t == 2
+        obs = np.full(3, np.nan if nan and not self.reward else 1.0, np.float32)
+        return obs, np.nan if nan and self.reward else 1.0, False, self.t >= 5, {}
+
+
+gym.register("TqcNanAtStep-v0", entry_point=NanAtStep)
+gym.register("TqcNanRewardAtStep-v0", entry_point=NanAtStep, kwargs=dict(reward=True))
+
+
+@pytest.mark.parametrize("reward", [False, True])
+def test_a_non_finite_step_of_the_eval_env_stops_the_evaluation_by_name(tmp_path, reward):
+    """A NaN observation or reward in an eval env's episode stops the evaluation naming its step and envs; before,
+    the observation went to the policy and the reward into the return."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax.host_loop import evaluate
+    from tqc_jax.run import NonFiniteError, build, close_envs, initial_key
+
+    env_id = "TqcNanRewardAtStep-v0" if reward else "TqcNanAtStep-v0"
+    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_eval_step", f"env.id={env_id}", "env.episode_length=5"),
+                                 resolve=True)
+    trainer, host_cfg, _ = build(cfg, train_env=False)
+    try:
+        state = trainer.init(initial_key(host_cfg))
+        with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its step 2 "
+                                                 r"\(eval envs \[0, 1\] of 2\); the evaluation stopped$"):
+            evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
+    finally:
+        close_envs(trainer)
+
+
 def test_an_id_without_a_time_limit_is_said_at_start(tmp_path, capsys):
     """An evaluation runs each eval env's episode to its end, which an env with no time limit may never reach."""
     run(_cfg(tmp_path, "nolimit", "env.id=TqcSeededReturns-v0", "total_env_steps=8", "eval_every=100",

@@ -478,6 +478,36 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypa
     assert np.isfinite(np.asarray(good.env_state.obs)).all()
 
 
+@pytest.mark.parametrize("eval_device", [None, "cpu"])
+def test_a_nan_in_the_eval_env_stops_the_run_after_its_row_and_checkpoint(tmp_path, monkeypatch, eval_device):
+    """The eval env's observations (not the training env's) go NaN at step 30 of an episode: the evaluation at
+    env step 256 stops the run naming it; that row is written without the evaluation and the checkpoint due
+    there is kept, as for any failed evaluation. Before, the row had a NaN return and the run trained on."""
+    made = []
+
+    def factory(backend=None, **kw):  # the run's training env first, then its eval env (then the template's)
+        made.append(None)
+        return NaNPendulum() if len(made) == 2 else Pendulum()
+
+    monkeypatch.setitem(envs._REGISTRY, "evalnan", factory)
+    cfg = OmegaConf.to_container(tiny_cfg(tmp_path / "nan", "env.episode_length=1000", "eval_every=256",
+                                          "checkpoint_every=128", "total_env_steps=1024",
+                                          *(["eval_device=cpu"] if eval_device else [])), resolve=True)
+    cfg["env"]["name"] = "evalnan"
+    expected = NonFiniteError if eval_device is None else RuntimeError
+    with pytest.raises(expected, match=r"non-finite observation or reward in the evaluation at env step 256: 4 eval "
+                                       r"env\(s\) gave one in their reset or first episode"):
+        run(cfg)
+    rows = list(csv.DictReader((tmp_path / "nan" / "metrics.csv").open()))
+    assert [int(r["env_steps"]) for r in rows][-1] == 256
+    assert all(r.get("eval_return_mean") in (None, "", "nan") for r in rows)
+    step, path = checkpoint.latest(tmp_path / "nan" / "checkpoints")
+    assert step == 256
+    restored = checkpoint.restore(path, _template(cfg)).agent
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(restored)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+
+
 class NaNRewardPendulum(Pendulum):
     """The reward of the 20th step of every episode is NaN; observations stay finite."""
 

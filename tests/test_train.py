@@ -374,6 +374,58 @@ def test_evaluation_of_an_auto_reset_env_compiles_no_reset(reset):
     assert (float(out["eval_return_min"]), float(out["eval_return_max"])) == (expected.min(), expected.max())
 
 
+class NaNAtStep3(Lifetime):
+    """Lifetime's episodes, whose observation (or, with `reward=True`, reward) is NaN at step 3; episodes of
+    lifetime 1 or 2 end before it, on every later episode step the values are finite again."""
+
+    def __init__(self, reward: bool = False):
+        self.reward = reward
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        nan = state.pipeline_state == 3
+        if self.reward:
+            return state.replace(reward=jnp.where(nan, jnp.nan, state.reward))
+        return state.replace(obs=jnp.where(nan, jnp.nan, state.obs))
+
+
+@pytest.mark.parametrize("reward", [False, True])
+@pytest.mark.parametrize("early_exit", [True, False])
+def test_evaluation_counts_the_eval_envs_whose_first_episode_went_non_finite(reward, early_exit):
+    """`eval_nonfinite_envs`: the eval envs whose first episode gave a NaN observation or reward (those of
+    lifetime >= 3 here); an env whose episode ended before step 3 is not counted, nor one whose NaN comes in a
+    later episode (the training env, which auto-resets, is never stepped)."""
+    n, limit = 32, 6
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(Lifetime(), episode_length=limit), n))
+    bad_env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(NaNAtStep3(reward), episode_length=limit), n))
+    agent = make_tqc(SMALL, Lifetime.observation_size, Lifetime.action_size)
+    cfg = TrainConfig(num_envs=n, batch_size=8, buffer_capacity=1000, warmup_steps=0, learning_starts=0)
+    key = jax.random.key(5)
+    lifetimes = eval_lifetimes(key, n)
+    assert 0 < (lifetimes >= 3).sum() < n
+    for eval_env, expected in ((env, 0), (bad_env, int((lifetimes >= 3).sum()))):
+        trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=limit, eval_early_exit=early_exit)
+        state = trainer.init(jax.random.key(0))
+        out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, key))
+        assert int(out["eval_nonfinite_envs"]) == expected
+
+
+def test_a_non_finite_evaluation_is_refused_by_name_and_its_count_pools_over_shards():
+    from tqc_jax.run import NonFiniteError, check_evaluation
+    from tqc_jax.train import combine_eval_stats
+
+    part = dict(eval_return_mean=1.0, eval_return_std=0.0, eval_return_min=1.0, eval_return_max=1.0,
+                eval_length_mean=2.0, eval_length_std=0.0, eval_length_min=2.0, eval_length_max=2.0)
+    assert combine_eval_stats([dict(part, eval_nonfinite_envs=0.0), dict(part, eval_nonfinite_envs=3.0),
+                               dict(part, eval_nonfinite_envs=1.0)])["eval_nonfinite_envs"] == 4.0
+    assert "eval_nonfinite_envs" not in combine_eval_stats([part, part])
+    assert check_evaluation(dict(part, eval_nonfinite_envs=0.0), 64) == part
+    with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward in the evaluation at env step 1,024: "
+                                             r"4 eval env\(s\) gave one in their reset or first episode; the "
+                                             r"evaluation stopped$"):
+        check_evaluation(dict(part, eval_nonfinite_envs=4.0), 1024)
+
+
 def _reference_n_step(one_step: dict, num_envs: int, n: int, gamma: float) -> dict:
     """NumPy n-step transitions from the one-step ones (rows in vector-step order, env-minor), per env: the
     discounted rewards of up to n steps of one episode, the last counted step's next obs, and γ^(k−1) times

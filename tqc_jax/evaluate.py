@@ -48,12 +48,13 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
     seed, lane = count("seed", seed, 0), count("lane", lane, 0)
     step = None if step is None else count("step", step, 0)
     episode_length = None if episode_length is None else count("episode_length", episode_length)
-    from tqc_jax.run import close_envs, load_run
+    from tqc_jax.run import check_evaluation, close_envs, load_run
 
     # a gymnasium run's training env is not made
     cfg, trainer, at, state = load_run(run_dir, episodes, lane, step, episode_length)
     try:
-        result = {k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats, jax.random.key(seed)).items()}
+        result = check_evaluation({k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats,
+                                                                              jax.random.key(seed)).items()})
     finally:
         close_envs(trainer)
     result.update(checkpoint_step=at, episodes=episodes, episode_length=cfg["env"].get("episode_length"), seed=seed,

@@ -676,20 +676,28 @@ class NStepPacker:
 def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats,
              seed: int | list[int]) -> dict:
     """One episode per eval env with the deterministic policy: return and length statistics. A non-finite
-    observation from the reset stops it by name (NonFiniteError; in a run, after its row, as any failed evaluation)."""
+    observation from the reset, or observation or reward in an env's first episode, stops it by name
+    (NonFiniteError; in a run, after its row, as any failed evaluation)."""
+    from tqc_jax.run import NonFiniteError
+
     obs = eval_env.reset(seed=seed)
     finite = np.isfinite(obs).reshape(len(obs), -1).all(axis=1)
     if not finite.all():
-        from tqc_jax.run import NonFiniteError
-
         raise NonFiniteError(f"non-finite observation from the eval env's reset (eval envs "
                              f"{np.flatnonzero(~finite).tolist()} of {len(obs)}); the evaluation stopped")
     n = eval_env.num_envs
     returns, lengths = np.full(n, np.nan), np.zeros(n)
     done = np.zeros(n, bool)
+    t = 0
     while not done.all():
         action = np.asarray(trainer.policy(agent_state.actor_params, stats, jnp.asarray(obs)))
         step = eval_env.step(action)
+        t += 1
+        bad = ~done & step["valid"] & ~(np.isfinite(step["next_obs"]).reshape(n, -1).all(axis=1)
+                                        & np.isfinite(step["reward"]))
+        if bad.any():
+            raise NonFiniteError(f"non-finite observation or reward from the eval env at its step {t} (eval envs "
+                                 f"{np.flatnonzero(bad).tolist()} of {n}); the evaluation stopped")
         ended = step["terminated"] | step["truncated"]
         first = ended & ~done  # each env's first episode only; episode_returns are in env order of `ended`
         returns[first] = step["episode_returns"][first[ended]]

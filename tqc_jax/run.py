@@ -49,6 +49,18 @@ class NonFiniteError(RuntimeError):
     """Training produced a NaN or inf; the message names the step and the quantity."""
 
 
+def check_evaluation(result: dict, step: int | None = None) -> dict:
+    """An evaluation's statistics without its `eval_nonfinite_envs` (the on-device trainer's count of eval envs
+    whose reset or first episode gave a non-finite observation or reward); NonFiniteError where it is not 0."""
+    result = dict(result)
+    bad = int(result.pop("eval_nonfinite_envs", 0))
+    if bad:
+        at = "" if step is None else f" at env step {int(step):,}"
+        raise NonFiniteError(f"non-finite observation or reward in the evaluation{at}: {bad} eval env(s) gave one "
+                             f"in their reset or first episode; the evaluation stopped")
+    return result
+
+
 class ConfigError(ValueError):
     """A run refused before it trains: a setting, the run directory or the checkpoint to resume (the message
     names the field, its value and what is allowed). The CLI prints it without a traceback."""
@@ -805,13 +817,13 @@ class _MetricsLog:
         if isinstance(evaluation, Future):
             if not evaluation.cancelled():  # done, or running (then waited for), or waited for with `wait`
                 try:
-                    row.update(evaluation.result())
+                    row.update(check_evaluation(evaluation.result(), row["env_steps"]))
                     self.last_eval = row["eval_return_mean"]
                 except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
                     failure = e
         elif evaluation is not None and (done or wait):
             try:
-                row.update(_scalars(self.evaluate(*evaluation)))
+                row.update(check_evaluation(_scalars(self.evaluate(*evaluation)), row["env_steps"]))
                 self.last_eval = row["eval_return_mean"]
             except Exception as e:  # noqa: BLE001 - re-raised below once the row is safe
                 failure = e

@@ -383,31 +383,39 @@ def make_trainer(env: Any, eval_env: Any, agent: Agent, cfg: TrainConfig, eval_e
             env_state = stepper.reset(key)
         n = env_state.obs.shape[0]
 
+        def finite(obs: jax.Array) -> jax.Array:
+            return jnp.all(jnp.isfinite(obs.reshape(n, -1)), axis=1)
+
         def step(carry, _):
-            t, env_state, ret, length, alive = carry
+            t, env_state, ret, length, alive, bad = carry
             alive = alive * (t < eval_episode_length)  # a last chunk's steps past the limit count for nothing
             action = policy(actor_params, stats, env_state.obs)
             env_state = stepper.step(env_state, action)
+            bad = bad | ((alive > 0) & ~(finite(env_state.obs) & jnp.isfinite(env_state.reward)))
             ret = ret + jnp.where(alive > 0, env_state.reward, 0.0)  # later episodes of the env count for nothing
             length = length + alive
             alive = alive * (1.0 - env_state.done)
-            return (t + 1, env_state, ret, length, alive), None
+            return (t + 1, env_state, ret, length, alive, bad), None
 
-        init_carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n))
+        init_carry = (jnp.zeros((), jnp.int32), env_state, jnp.zeros(n), jnp.zeros(n), jnp.ones(n),
+                      ~finite(env_state.obs))
         if eval_early_exit:
             chunk = min(50, eval_episode_length)
 
             def running(carry):
-                t, *_, alive = carry
+                t, _, _, _, alive, _ = carry
                 return (t < eval_episode_length) & jnp.any(alive > 0)
 
             def steps(carry):
                 return jax.lax.scan(step, carry, None, length=chunk)[0]
 
-            _, _, ret, length, _ = jax.lax.while_loop(running, steps, init_carry)
+            _, _, ret, length, _, bad = jax.lax.while_loop(running, steps, init_carry)
         else:
-            (_, _, ret, length, _), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
+            (_, _, ret, length, _, bad), _ = jax.lax.scan(step, init_carry, None, length=eval_episode_length)
         return dict(
+            # eval envs whose reset or first episode gave a non-finite observation or reward; `tqc_jax.run` and
+            # `tqc_jax.evaluate` stop on it by name (`check_evaluation`) and pop it from the statistics
+            eval_nonfinite_envs=jnp.sum(bad),
             eval_return_mean=jnp.mean(ret), eval_return_std=jnp.std(ret), eval_return_min=jnp.min(ret),
             eval_return_max=jnp.max(ret), eval_length_mean=jnp.mean(length), eval_length_std=jnp.std(length),
             eval_length_min=jnp.min(length), eval_length_max=jnp.max(length),
@@ -592,8 +600,10 @@ def auto_eval_shards(eval_envs: int, cpus: int) -> int:
 
 def combine_eval_stats(parts: list[dict[str, float]]) -> dict[str, float]:
     """The evaluation statistics of equal-sized groups of envs as those of all of them: mean, population std,
-    min and max of `eval_return` and `eval_length`."""
+    min and max of `eval_return` and `eval_length`; `eval_nonfinite_envs` summed."""
     out = {}
+    if any("eval_nonfinite_envs" in p for p in parts):
+        out["eval_nonfinite_envs"] = float(sum(p.get("eval_nonfinite_envs", 0.0) for p in parts))
     for name in ("eval_return", "eval_length"):
         means = [p[f"{name}_mean"] for p in parts]
         mean = sum(means) / len(parts)
