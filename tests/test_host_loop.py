@@ -1527,7 +1527,7 @@ def test_an_eval_env_worker_ended_by_the_ctrl_c_stops_the_run_with_a_checkpoint(
 
     real_evaluate, evaluations = host_loop.evaluate, []
 
-    def evaluate(trainer, eval_env, agent_state, stats, seed):
+    def evaluate(trainer, eval_env, agent_state, stats, seed, where=""):
         evaluations.append(seed)
 
         class EndedWorkers:  # the second evaluation's third step finds the workers gone
@@ -1758,8 +1758,8 @@ class NanAtStep(gym.Env):
     observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
-    def __init__(self, reward=False):
-        self.reward = reward
+    def __init__(self, reward=False, at=2):
+        self.reward, self.at = reward, at
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -1768,13 +1768,14 @@ class NanAtStep(gym.Env):
 
     def step(self, action):
         self.t += 1
-        nan = self.t == 2
+        nan = self.t == self.at
         obs = np.full(3, np.nan if nan and not self.reward else 1.0, np.float32)
         return obs, np.nan if nan and self.reward else 1.0, False, self.t >= 5, {}
 
 
 gym.register("TqcNanAtStep-v0", entry_point=NanAtStep)
 gym.register("TqcNanRewardAtStep-v0", entry_point=NanAtStep, kwargs=dict(reward=True))
+gym.register("TqcNeverNan-v0", entry_point=NanAtStep, kwargs=dict(at=-1))
 
 
 @pytest.mark.parametrize("reward", [False, True])
@@ -1792,11 +1793,80 @@ def test_a_non_finite_step_of_the_eval_env_stops_the_evaluation_by_name(tmp_path
     trainer, host_cfg, _ = build(cfg, train_env=False)
     try:
         state = trainer.init(initial_key(host_cfg))
-        with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its step 2 "
+        with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its episode step 2 "
                                                  r"\(eval envs \[0, 1\] of 2\); the evaluation stopped$"):
             evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
     finally:
         close_envs(trainer)
+
+
+class NanAfterFirstEpisode(gym.Env):
+    """The env reset with seed 1 has 1-step episodes whose later (auto-reset) episodes go NaN at their step 2 and
+    reset NaN; any other has finite 5-step episodes of reward 1."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    short = False
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.short, self.later = seed == 1, False
+        else:
+            self.later = True
+        self.t = 0
+        return np.full(3, np.nan if self.short and self.later else 1.0, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        nan = self.short and self.later and self.t == 2
+        return np.full(3, np.nan if nan else 1.0, np.float32), np.nan if nan else 1.0, False, \
+            self.t >= (1 if self.short and not self.later else 5), {}
+
+
+gym.register("TqcNanAfterFirstEpisode-v0", entry_point=NanAfterFirstEpisode)
+
+
+def test_an_eval_env_going_non_finite_after_its_first_episode_is_not_refused(tmp_path):
+    """Only each eval env's first episode counts: env 0's auto-reset and its second episode are NaN while env 1's
+    first episode runs, and the evaluation still ends with the first episodes' statistics."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax.host_loop import evaluate
+    from tqc_jax.run import build, close_envs, initial_key
+
+    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_later", "env.id=TqcNanAfterFirstEpisode-v0",
+                                      "env.episode_length=5"), resolve=True)
+    trainer, host_cfg, _ = build(cfg, train_env=False)
+    try:
+        state = trainer.init(initial_key(host_cfg))
+        out = evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
+    finally:
+        close_envs(trainer)
+    assert (out["eval_return_min"], out["eval_return_max"], out["eval_length_min"], out["eval_length_max"]) == \
+        (1.0, 5.0, 1.0, 5.0)
+
+
+def test_a_non_finite_eval_step_stops_a_lanes_run_naming_its_step_and_lane(tmp_path, monkeypatch):
+    """In a run the message names the evaluation's env step and, with lanes, the lane's seed; its row is written
+    without the evaluation. The training envs never go NaN, the eval envs (made first) at step 2 of an episode."""
+    from envs import gym_envs
+    from tqc_jax.run import NonFiniteError
+
+    real, made = gym_envs.make_gym, []
+
+    def make_gym(name, num_envs, **kw):
+        made.append(num_envs)
+        return real(name, num_envs, **dict(kw, id="TqcNanAtStep-v0") if len(made) == 1 else kw)
+
+    monkeypatch.setattr(gym_envs, "make_gym", make_gym)
+    with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its episode "
+                                             r"step 2 in the evaluation at env step 16 of the lane of seed 0 \(eval "
+                                             r"envs \[0, 1\] of 2\); the evaluation stopped$"):
+        run(_cfg(tmp_path, "nan_lanes", "env.id=TqcNeverNan-v0", "env.episode_length=5", "num_seeds=2",
+                 "total_env_steps=40", "warmup_steps=40", "learning_starts=40", "eval_every=16", "checkpoint_every=16"))
+    rows = list(csv.DictReader((tmp_path / "nan_lanes" / "metrics.csv").open()))
+    assert int(rows[-1]["env_steps"]) == 16 and rows[-1].get("eval_return_mean") in (None, "", "nan")
 
 
 def test_an_id_without_a_time_limit_is_said_at_start(tmp_path, capsys):

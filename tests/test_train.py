@@ -410,6 +410,35 @@ def test_evaluation_counts_the_eval_envs_whose_first_episode_went_non_finite(rew
         assert int(out["eval_nonfinite_envs"]) == expected
 
 
+class NaNAfter60(Lifetime):
+    """Episodes of 1,000 steps whose observation and reward are NaN from step 61 on."""
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(obs=state.obs.at[1].set(1000.0))
+
+    def step(self, state, action):
+        state = super().step(state, action)
+        nan = state.pipeline_state > 60
+        return state.replace(obs=jnp.where(nan, jnp.nan, state.obs), reward=jnp.where(nan, jnp.nan, state.reward))
+
+
+@pytest.mark.parametrize("early_exit", [True, False])
+def test_the_non_finite_count_ignores_steps_past_the_evaluation_length(early_exit):
+    """Early exit steps in chunks of 50, so an evaluation of 60 steps steps to 100: the NaN from step 61 is past its
+    length and not counted; an evaluation of 61 steps counts every env."""
+    n = 4
+    env = AutoResetWrapper(VmapWrapper(EpisodeWrapper(NaNAfter60(), episode_length=1000), n))
+    agent = make_tqc(SMALL, Lifetime.observation_size, Lifetime.action_size)
+    cfg = TrainConfig(num_envs=n, batch_size=8, buffer_capacity=1000, warmup_steps=0, learning_starts=0)
+    for length, expected in ((60, 0), (61, n)):
+        trainer = make_trainer(env, env, agent, cfg, eval_episode_length=length, eval_early_exit=early_exit)
+        state = trainer.init(jax.random.key(0))
+        out = jax.device_get(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(1)))
+        assert int(out["eval_nonfinite_envs"]) == expected
+        assert float(out["eval_length_mean"]) == length
+
+
 def test_a_non_finite_evaluation_is_refused_by_name_and_its_count_pools_over_shards():
     from tqc_jax.run import NonFiniteError, check_evaluation
     from tqc_jax.train import combine_eval_stats
@@ -421,8 +450,7 @@ def test_a_non_finite_evaluation_is_refused_by_name_and_its_count_pools_over_sha
     assert "eval_nonfinite_envs" not in combine_eval_stats([part, part])
     assert check_evaluation(dict(part, eval_nonfinite_envs=0.0), 64) == part
     with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward in the evaluation at env step 1,024: "
-                                             r"4 eval env\(s\) gave one in their reset or first episode; the "
-                                             r"evaluation stopped$"):
+                                             r"4 of the eval envs gave one in their reset or first episode$"):
         check_evaluation(dict(part, eval_nonfinite_envs=4.0), 1024)
 
 

@@ -54,7 +54,7 @@ def evaluate(run_dir: str | Path, episodes: int = 10, render: bool = False, seed
     cfg, trainer, at, state = load_run(run_dir, episodes, lane, step, episode_length)
     try:
         result = check_evaluation({k: float(v) for k, v in trainer.evaluate(state.agent, state.obs_stats,
-                                                                              jax.random.key(seed)).items()})
+                                                                              jax.random.key(seed)).items()}, at)
     finally:
         close_envs(trainer)
     result.update(checkpoint_step=at, episodes=episodes, episode_length=cfg["env"].get("episode_length"), seed=seed,

@@ -674,16 +674,17 @@ class NStepPacker:
 
 
 def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: RunningStats,
-             seed: int | list[int]) -> dict:
+             seed: int | list[int], where: str = "") -> dict:
     """One episode per eval env with the deterministic policy: return and length statistics. A non-finite
     observation from the reset, or observation or reward in an env's first episode, stops it by name
-    (NonFiniteError; in a run, after its row, as any failed evaluation)."""
+    (NonFiniteError, `where` saying which evaluation, e.g. " at env step 1,024"; in a run, after its row, as
+    any failed evaluation)."""
     from tqc_jax.run import NonFiniteError
 
     obs = eval_env.reset(seed=seed)
     finite = np.isfinite(obs).reshape(len(obs), -1).all(axis=1)
     if not finite.all():
-        raise NonFiniteError(f"non-finite observation from the eval env's reset (eval envs "
+        raise NonFiniteError(f"non-finite observation from the eval env's reset{where} (eval envs "
                              f"{np.flatnonzero(~finite).tolist()} of {len(obs)}); the evaluation stopped")
     n = eval_env.num_envs
     returns, lengths = np.full(n, np.nan), np.zeros(n)
@@ -696,7 +697,8 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
         bad = ~done & step["valid"] & ~(np.isfinite(step["next_obs"]).reshape(n, -1).all(axis=1)
                                         & np.isfinite(step["reward"]))
         if bad.any():
-            raise NonFiniteError(f"non-finite observation or reward from the eval env at its step {t} (eval envs "
+            raise NonFiniteError(f"non-finite observation or reward from the eval env at its episode step {t}{where} "
+                                 f"(eval envs "
                                  f"{np.flatnonzero(bad).tolist()} of {n}); the evaluation stopped")
         ended = step["terminated"] | step["truncated"]
         first = ended & ~done  # each env's first episode only; episode_returns are in env order of `ended`
@@ -1053,7 +1055,9 @@ def run(cfg: dict, trainer: HostTrainer, env, eval_env, run_dir, state: HostStat
             t_e = time.perf_counter()
             try:
                 results = [evaluate(trainer, eval_env, lane(agent_state, s, hc), lane(stats, s, hc),
-                                    reset_seeds(hc.seed + s, 1, env_steps, eval_env.num_envs))
+                                    reset_seeds(hc.seed + s, 1, env_steps, eval_env.num_envs),
+                                    where=f" in the evaluation at env step {env_steps:,}"
+                                    + (f" of the lane of seed {hc.seed + s}" if lanes > 1 else ""))
                            for s in range(lanes)]
             except ENDED_WORKER_ERRORS as err:
                 if not interrupt.requested:

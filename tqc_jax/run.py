@@ -56,8 +56,8 @@ def check_evaluation(result: dict, step: int | None = None) -> dict:
     bad = int(result.pop("eval_nonfinite_envs", 0))
     if bad:
         at = "" if step is None else f" at env step {int(step):,}"
-        raise NonFiniteError(f"non-finite observation or reward in the evaluation{at}: {bad} eval env(s) gave one "
-                             f"in their reset or first episode; the evaluation stopped")
+        raise NonFiniteError(f"non-finite observation or reward in the evaluation{at}: {bad} of the eval envs gave "
+                             f"one in their reset or first episode")
     return result
 
 
