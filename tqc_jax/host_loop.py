@@ -698,8 +698,7 @@ def evaluate(trainer: HostTrainer, eval_env, agent_state: AgentState, stats: Run
                                         & np.isfinite(step["reward"]))
         if bad.any():
             raise NonFiniteError(f"non-finite observation or reward from the eval env at its episode step {t}{where} "
-                                 f"(eval envs "
-                                 f"{np.flatnonzero(bad).tolist()} of {n}); the evaluation stopped")
+                                 f"(eval envs {np.flatnonzero(bad).tolist()} of {n}); the evaluation stopped")
         ended = step["terminated"] | step["truncated"]
         first = ended & ~done  # each env's first episode only; episode_returns are in env order of `ended`
         returns[first] = step["episode_returns"][first[ended]]
