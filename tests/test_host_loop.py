@@ -1731,24 +1731,31 @@ def test_a_non_finite_reset_observation_stops_the_run_before_it_is_stored(tmp_pa
     assert not (tmp_path / "nanreset" / "checkpoints").exists() or not any((tmp_path / "nanreset" / "checkpoints").iterdir())
 
 
-def test_a_non_finite_reset_observation_of_the_eval_env_stops_the_evaluation_by_name(tmp_path):
-    """The eval env's reset is checked as the training env's is; before, its NaN observation went to the policy and
-    the evaluation's returns were whatever the NaN actions gave."""
+def _evaluate_fresh_policy(tmp_path, name: str, env_id: str) -> dict:
+    """`host_loop.evaluate` of a fresh policy on 2 eval envs of `env_id` (5-step episodes) reset with seeds 1 and 2,
+    the eval envs closed afterwards whatever it raises."""
     from omegaconf import OmegaConf
 
     from tqc_jax.host_loop import evaluate
-    from tqc_jax.run import NonFiniteError, build, close_envs, initial_key
+    from tqc_jax.run import build, close_envs, initial_key
 
-    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_eval", "env.id=TqcNanOnSeededReset-v0", "env.episode_length=5"),
-                                 resolve=True)
+    cfg = OmegaConf.to_container(_cfg(tmp_path, name, f"env.id={env_id}", "env.episode_length=5"), resolve=True)
     trainer, host_cfg, _ = build(cfg, train_env=False)
     try:
         state = trainer.init(initial_key(host_cfg))
-        with pytest.raises(NonFiniteError, match=r"^non-finite observation from the eval env's reset \(eval envs "
-                                                 r"\[0, 1\] of 2\); the evaluation stopped$"):
-            evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
+        return evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
     finally:
         close_envs(trainer)
+
+
+def test_a_non_finite_reset_observation_of_the_eval_env_stops_the_evaluation_by_name(tmp_path):
+    """The eval env's reset is checked as the training env's is; before, its NaN observation went to the policy and
+    the evaluation's returns were whatever the NaN actions gave."""
+    from tqc_jax.run import NonFiniteError
+
+    with pytest.raises(NonFiniteError, match=r"^non-finite observation from the eval env's reset \(eval envs "
+                                             r"\[0, 1\] of 2\); the evaluation stopped$"):
+        _evaluate_fresh_policy(tmp_path, "nan_eval", "TqcNanOnSeededReset-v0")
 
 
 class NanAtStep(gym.Env):
@@ -1782,22 +1789,11 @@ gym.register("TqcNeverNan-v0", entry_point=NanAtStep, kwargs=dict(at=-1))
 def test_a_non_finite_step_of_the_eval_env_stops_the_evaluation_by_name(tmp_path, reward):
     """A NaN observation or reward in an eval env's episode stops the evaluation naming its step and envs; before,
     the observation went to the policy and the reward into the return."""
-    from omegaconf import OmegaConf
+    from tqc_jax.run import NonFiniteError
 
-    from tqc_jax.host_loop import evaluate
-    from tqc_jax.run import NonFiniteError, build, close_envs, initial_key
-
-    env_id = "TqcNanRewardAtStep-v0" if reward else "TqcNanAtStep-v0"
-    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_eval_step", f"env.id={env_id}", "env.episode_length=5"),
-                                 resolve=True)
-    trainer, host_cfg, _ = build(cfg, train_env=False)
-    try:
-        state = trainer.init(initial_key(host_cfg))
-        with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its episode step 2 "
-                                                 r"\(eval envs \[0, 1\] of 2\); the evaluation stopped$"):
-            evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
-    finally:
-        close_envs(trainer)
+    with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward from the eval env at its episode step 2 "
+                                             r"\(eval envs \[0, 1\] of 2\); the evaluation stopped$"):
+        _evaluate_fresh_policy(tmp_path, "nan_eval_step", "TqcNanRewardAtStep-v0" if reward else "TqcNanAtStep-v0")
 
 
 class NanAfterFirstEpisode(gym.Env):
@@ -1830,19 +1826,7 @@ gym.register("TqcNanAfterFirstEpisode-v0", entry_point=NanAfterFirstEpisode)
 def test_an_eval_env_going_non_finite_after_its_first_episode_is_not_refused(tmp_path):
     """Only each eval env's first episode counts: env 0's auto-reset and its second episode are NaN while env 1's
     first episode runs, and the evaluation still ends with the first episodes' statistics."""
-    from omegaconf import OmegaConf
-
-    from tqc_jax.host_loop import evaluate
-    from tqc_jax.run import build, close_envs, initial_key
-
-    cfg = OmegaConf.to_container(_cfg(tmp_path, "nan_later", "env.id=TqcNanAfterFirstEpisode-v0",
-                                      "env.episode_length=5"), resolve=True)
-    trainer, host_cfg, _ = build(cfg, train_env=False)
-    try:
-        state = trainer.init(initial_key(host_cfg))
-        out = evaluate(trainer, trainer.eval_env, state.agent, state.obs_stats, [1, 2])
-    finally:
-        close_envs(trainer)
+    out = _evaluate_fresh_policy(tmp_path, "nan_later", "TqcNanAfterFirstEpisode-v0")
     assert (out["eval_return_min"], out["eval_return_max"], out["eval_length_min"], out["eval_length_max"]) == \
         (1.0, 5.0, 1.0, 5.0)
 
