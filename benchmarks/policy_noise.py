@@ -69,7 +69,7 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
         raise ValueError(f"env.name={name!r}: this script replays gymnasium (host-loop) runs only")
     env = gym_envs.make_gym(name, episodes, seed=seed, **env_cfg)
     actor = networks.Actor(env.action_size, tuple(cfg["algo"]["actor_hidden"]),
-                           cfg["algo"].get("compute_dtype", "float32"))
+                           cfg["algo"].get("compute_dtype", "float32"), bool(cfg["algo"].get("d2rl", False)))
     stats = loaded.obs_stats
     normalise = stats.normalize if cfg.get("normalize_obs", False) else (lambda x: x)
 

@@ -20,6 +20,8 @@ BAD_TQC = [
     ("critic_dropout", 1.0),
     ("critic_dropout", -0.01),
     ("critic_dropout", "0.01"),
+    ("d2rl", 1),
+    ("d2rl", "true"),
     ("gamma", 1.0),
     ("gamma", -0.1),
     ("tau", 1.5),

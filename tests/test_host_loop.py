@@ -265,6 +265,38 @@ def test_droq_preset_learns_pendulum_v1_in_a_thousand_env_steps(tmp_path):
     assert float(last["eval_return_mean"]) > _random_pendulum_return() + 700, last["eval_return_mean"]
 
 
+def test_d2rl_runs_through_the_cli_config_and_its_policy_loads_as_trained(tmp_path):
+    """algo.d2rl=true reaches the agent (the checkpoint's kernels after the first take the input too), the run's
+    policy files and its checkpoint rebuild the same dense actor (a plain one would not restore), the NumPy D2RL
+    forward pass of the saved parameters is load_policy's action, and a resume cannot switch it off."""
+    from tqc_jax import TQCConfig, checkpoint, load_policy, make_tqc
+    from tqc_jax.train import RunningStats
+    from tqc_jax.run import resume_config
+
+    run_dir = run(_cfg(tmp_path, "d2rl", "algo.d2rl=true", "total_env_steps=200", "warmup_steps=50",
+                       "learning_starts=50", "eval_every=200", "checkpoint_every=200"))
+    step, path = checkpoint.latest(run_dir / "checkpoints")
+    # the critics' second kernels take [h, obs, action] (16 + 3 + 2 rows), per critic
+    assert (2, 16 + 3 + 2, 16) in checkpoint.stored_shapes(path).values()
+    agent = make_tqc(TQCConfig(n_critics=2, n_quantiles=5, critic_hidden=(16, 16), actor_hidden=(16, 16), d2rl=True), 3, 2)
+    import jax
+
+    template = (agent.init(jax.random.key(0)).actor_params, RunningStats.create(3))
+    actor = checkpoint.restore(checkpoint.latest(run_dir / "policy")[1], template)[0]["params"]["MLP_0"]
+    assert np.asarray(actor["Dense_1"]["kernel"]).shape == (16 + 3, 16)  # [h, obs]: 3 observations
+    assert np.asarray(actor["Dense_2"]["kernel"]).shape == (16, 4)  # the head: the last hidden layer alone
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    x = obs.astype(np.float64)  # the scripted env's runs do not normalise (normalize_obs false for gym runs)
+    h = np.maximum(x @ np.asarray(actor["Dense_0"]["kernel"], np.float64) + np.asarray(actor["Dense_0"]["bias"]), 0)
+    h = np.maximum(np.concatenate([h, x], 1) @ np.asarray(actor["Dense_1"]["kernel"], np.float64)
+                   + np.asarray(actor["Dense_1"]["bias"]), 0)
+    mean = (h @ np.asarray(actor["Dense_2"]["kernel"], np.float64) + np.asarray(actor["Dense_2"]["bias"]))[:, :2]
+    for policy in (load_policy(run_dir), load_policy(run_dir, step=step)):
+        np.testing.assert_allclose(np.asarray(policy(obs)), np.tanh(mean), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match=r"algo.d2rl=False differs from the run's algo.d2rl=True"):
+        resume_config(run_dir, ["algo.d2rl=false"])
+
+
 def test_max_episodes_stops_the_run_with_a_final_checkpoint_and_row(tmp_path, capsys):
     from tqc_jax import checkpoint
 

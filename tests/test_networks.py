@@ -119,3 +119,43 @@ def test_ensemble_dropout_draws_a_mask_per_critic_and_is_off_by_default(key):
     assert not np.allclose(a[:, 0], a[:, 1]) and not np.allclose(a[:, 1], a[:, 2])
     assert not np.allclose(a, b)
     np.testing.assert_array_equal(a, train(jax.random.key(1)))
+
+
+def _np_d2rl_forward(w, x, n_hidden):
+    """D2RL's dense MLP in NumPy: h1 = relu(x W0 + b0); h_{i+1} = relu([h_i, x] W_i + b_i); out = h_L W_L + b_L."""
+    h = x
+    for i in range(n_hidden):
+        layer_in = h if i == 0 else np.concatenate([h, x], axis=-1)
+        h = np.maximum(layer_in @ np.asarray(w[f"Dense_{i}"]["kernel"], np.float64) + np.asarray(w[f"Dense_{i}"]["bias"]), 0.0)
+    return h @ np.asarray(w[f"Dense_{n_hidden}"]["kernel"], np.float64) + np.asarray(w[f"Dense_{n_hidden}"]["bias"])
+
+
+def test_d2rl_feeds_the_input_to_every_later_hidden_layer_of_actor_and_critics(key):
+    """D2RL (Sinha et al., 2020): hidden layers 2..L take [previous layer, input], the output layer the last
+    hidden layer alone; the kernels' fan-in (and so the torch-default init bound) includes the input's width."""
+    hidden, obs_size, act_size = (16, 12, 8), 5, 2
+    obs = jax.random.normal(key, (9, obs_size))
+    act = jax.random.uniform(jax.random.key(4), (9, act_size), minval=-1)
+    ens = CriticEnsemble(3, 4, hidden, dense_inputs=True)
+    params = ens.init(key, obs, act)["params"]["critics"]["MLP_0"]
+    x = np.concatenate([np.asarray(obs), np.asarray(act)], axis=1).astype(np.float64)
+    fan_ins = [obs_size + act_size, 16 + obs_size + act_size, 12 + obs_size + act_size, 8]
+    for i, fan_in in enumerate(fan_ins):
+        kernel = np.asarray(params[f"Dense_{i}"]["kernel"])
+        assert kernel.shape[1:] == (fan_in, (*hidden, 4)[i])  # (critic, fan-in, width)
+        assert np.abs(kernel).max() <= 1 / math.sqrt(fan_in)
+    out = np.asarray(ens.apply({"params": {"critics": {"MLP_0": params}}}, obs, act))
+    for n in range(3):
+        member = jax.tree.map(lambda p: p[n], params)
+        np.testing.assert_allclose(out[:, n], _np_d2rl_forward(member, x, len(hidden)), rtol=1e-4, atol=1e-5)
+    # the plain network of the same widths is a different function (same names, narrower kernels)
+    plain = CriticEnsemble(3, 4, hidden).init(key, obs, act)["params"]["critics"]["MLP_0"]
+    assert jax.tree.structure(plain) == jax.tree.structure(params)
+    assert plain["Dense_1"]["kernel"].shape[1] == 16
+
+    actor = Actor(action_size=act_size, hidden=(16, 12), dense_inputs=True)
+    actor_params = actor.init(key, obs)
+    mean, log_std = actor.apply(actor_params, obs)
+    expected = _np_d2rl_forward(actor_params["params"]["MLP_0"], np.asarray(obs, np.float64), 2)
+    np.testing.assert_allclose(np.asarray(mean), expected[:, :act_size], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(log_std), np.clip(expected[:, act_size:], -20, 2), rtol=1e-4, atol=1e-5)

@@ -86,6 +86,7 @@ class _ActorCriticConfig:
     actor_hidden: tuple[int, ...] = (256, 256)
     critic_layer_norm: bool = False
     critic_dropout: float = 0.0  # DroQ's dropout rate in the critics (0.01 there), Dense → Dropout → LayerNorm → ReLU
+    d2rl: bool = False  # D2RL's dense inputs (Sinha et al., 2020): hidden layers after the first also take the input
     gamma: float = 0.99
     tau: float = 0.005
     actor_lr: float = 3e-4
@@ -104,6 +105,7 @@ class _ActorCriticConfig:
         object.__setattr__(self, "critic_hidden", _check_hidden("critic_hidden", self.critic_hidden))
         object.__setattr__(self, "actor_hidden", _check_hidden("actor_hidden", self.actor_hidden))
         _check_bool("critic_layer_norm", self.critic_layer_norm)
+        _check_bool("d2rl", self.d2rl)
         _check_real("critic_dropout", self.critic_dropout, 0.0, 1.0, lo_open=False, hi_open=True)
         for name in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr"):
             check_hparam(name, name, getattr(self, name))

@@ -50,7 +50,11 @@ class Dense(nn.Module):
 class MLP(nn.Module):
     """ReLU MLP; optional dropout and LayerNorm before each activation, in DroQ's order
     (Dense → Dropout → LayerNorm → ReLU; Hiraoka et al., 2022). Dropout has no parameters, so the
-    parameter tree does not depend on its rate; it is active only where `deterministic` is False."""
+    parameter tree does not depend on its rate; it is active only where `deterministic` is False.
+
+    `dense_inputs` (D2RL; Sinha et al., 2020): every hidden layer after the first takes the network's input
+    concatenated after the previous layer's output, [h, x], so its kernel has width + input rows; the output
+    layer takes the last hidden layer alone, as D2RL's networks do. Same parameter names, wider kernels."""
 
     hidden: Sequence[int]
     out: int
@@ -58,10 +62,14 @@ class MLP(nn.Module):
     compute_dtype: str = "float32"
     dropout_rate: float = 0.0
     deterministic: bool = True
+    dense_inputs: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden:
+        inputs = x
+        for i, width in enumerate(self.hidden):
+            if self.dense_inputs and i > 0:
+                x = jnp.concatenate([x, inputs], axis=-1)
             x = Dense(width, self.compute_dtype)(x)
             if self.dropout_rate > 0.0:
                 x = nn.Dropout(self.dropout_rate, deterministic=self.deterministic)(x)
@@ -72,15 +80,18 @@ class MLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """Gaussian policy head: returns (mean, log_std) of the pre-tanh action, log_std clipped to [-20, 2]."""
+    """Gaussian policy head: returns (mean, log_std) of the pre-tanh action, log_std clipped to [-20, 2];
+    `dense_inputs`: D2RL's dense connections of the observation (`MLP`)."""
 
     action_size: int
     hidden: Sequence[int]
     compute_dtype: str = "float32"
+    dense_inputs: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.action_size, compute_dtype=self.compute_dtype)(obs)
+        out = MLP(self.hidden, 2 * self.action_size, compute_dtype=self.compute_dtype,
+                  dense_inputs=self.dense_inputs)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -98,7 +109,8 @@ def sample_tanh_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array) ->
 
 
 class Critic(nn.Module):
-    """One critic: (obs, action) -> `n_outputs` values (M quantile atoms for TQC, 1 Q-value for SAC)."""
+    """One critic: (obs, action) -> `n_outputs` values (M quantile atoms for TQC, 1 Q-value for SAC);
+    `dense_inputs`: D2RL's dense connections of [obs, action] (`MLP`)."""
 
     n_outputs: int
     hidden: Sequence[int]
@@ -106,12 +118,13 @@ class Critic(nn.Module):
     compute_dtype: str = "float32"
     dropout_rate: float = 0.0
     deterministic: bool = True
+    dense_inputs: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
         return MLP(self.hidden, self.n_outputs, self.layer_norm, self.compute_dtype, self.dropout_rate,
-                   self.deterministic, name="MLP_0")(x)
+                   self.deterministic, self.dense_inputs, name="MLP_0")(x)
 
 
 def apply_critic(critic: "CriticEnsemble", params, obs: jax.Array, action: jax.Array, key: jax.Array) -> jax.Array:
@@ -144,6 +157,7 @@ class CriticEnsemble(nn.Module):
     layer_norm: bool = False
     compute_dtype: str = "float32"
     dropout_rate: float = 0.0
+    dense_inputs: bool = False  # D2RL (`MLP`)
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -156,4 +170,4 @@ class CriticEnsemble(nn.Module):
             axis_size=self.n_critics,
         )
         return stacked(self.n_outputs, self.hidden, self.layer_norm, self.compute_dtype, self.dropout_rate,
-                       deterministic, name="critics")(obs, action)
+                       deterministic, self.dense_inputs, name="critics")(obs, action)

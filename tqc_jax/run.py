@@ -1650,7 +1650,7 @@ def main() -> None:
 # for a run's life. buffer_capacity is too where the checkpoint holds the buffer, which the checkpoint itself
 # says (`_check_checkpoint_fits`)
 _STATE_SHAPE_KEYS = ("num_envs", "num_seeds", "algo.n_critics", "algo.n_quantiles",
-                     "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm")
+                     "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm", "algo.d2rl")
 
 
 # what else a resume cannot change, and why: the checkpoint's state holds it (where the state's value would silently

@@ -17,9 +17,9 @@ def make_sac(cfg: SACConfig, obs_size: int, action_size: int) -> Agent:
     if not isinstance(cfg, SACConfig):
         raise TypeError(f"make_sac needs a SACConfig, got {type(cfg).__name__}")
     obs_size, action_size = check_sizes(obs_size, action_size)
-    actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype)
+    actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype, cfg.d2rl)
     critic = CriticEnsemble(cfg.n_critics, 1, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype,
-                            cfg.critic_dropout)
+                            cfg.critic_dropout, cfg.d2rl)
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Σ_n ½ E[(Q_n(s, a) − y)²], y = r + γ·discount·(min_n Q̄_n(s', a') − α log π(a'|s'))."""

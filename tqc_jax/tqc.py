@@ -21,9 +21,9 @@ def make_tqc(cfg: TQCConfig, obs_size: int, action_size: int) -> Agent:
         raise TypeError(f"make_tqc needs a TQCConfig, got {type(cfg).__name__}")
     obs_size, action_size = check_sizes(obs_size, action_size)
     n_critics, n_quantiles = cfg.n_critics, cfg.n_quantiles
-    actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype)
+    actor = Actor(action_size, cfg.actor_hidden, cfg.compute_dtype, cfg.d2rl)
     critic = CriticEnsemble(n_critics, n_quantiles, cfg.critic_hidden, cfg.critic_layer_norm, cfg.compute_dtype,
-                            cfg.critic_dropout)
+                            cfg.critic_dropout, cfg.d2rl)
 
     def critic_loss(critic_params, target_critic_params, actor_params, alpha, hp: HParams, batch: Transition, key):
         """Quantile Huber loss of every critic against the truncated pooled target atoms."""

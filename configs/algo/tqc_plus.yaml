@@ -11,6 +11,7 @@ algo:
   actor_hidden: [256, 256]
   critic_layer_norm: false
   critic_dropout: 0.0  # DroQ's dropout in the critics (0.01 there; Dense -> Dropout -> LayerNorm -> ReLU)
+  d2rl: false  # D2RL's dense inputs: hidden layers after the first also take the input (actor and critics)
   gamma: 0.99
   tau: 0.005
   actor_lr: 3.0e-4
