@@ -494,9 +494,9 @@ def test_a_nan_in_the_eval_env_stops_the_run_after_its_row_and_checkpoint(tmp_pa
                                           "checkpoint_every=128", "total_env_steps=1024",
                                           *(["eval_device=cpu"] if eval_device else [])), resolve=True)
     cfg["env"]["name"] = "evalnan"
-    expected = NonFiniteError if eval_device is None else RuntimeError
-    with pytest.raises(expected, match=r"non-finite observation or reward in the evaluation at env step 256: 4 of the "
-                                       r"eval envs gave one in their reset or first episode"):
+    # the same error in line and from eval_device=cpu's thread (before, a RuntimeError there naming the step twice)
+    with pytest.raises(NonFiniteError, match=r"^non-finite observation or reward in the evaluation at env step 256: 4 "
+                                             r"of the eval envs gave one in their reset or first episode$"):
         run(cfg)
     rows = list(csv.DictReader((tmp_path / "nan" / "metrics.csv").open()))
     assert [int(r["env_steps"]) for r in rows][-1] == 256

@@ -836,7 +836,9 @@ class _MetricsLog:
             self.writer.flush()
         if failure is not None:
             if not final:
-                if not self.background:  # in line: the error itself (out of memory, say), as the loop raises it
+                # in line: the error itself (out of memory, say), as the loop raises it; a NonFiniteError as itself
+                # in the background too (its message names the env step), so it is caught by type either way
+                if not self.background or isinstance(failure, NonFiniteError):
                     raise failure
                 raise RuntimeError(f"the evaluation at env step {row['env_steps']:,} failed on "
                                    f"eval_device=cpu: {type(failure).__name__}: {failure}") from failure
