@@ -58,7 +58,7 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
     import jax.numpy as jnp
 
     from envs import gym_envs
-    from tqc_jax import networks
+    from tqc_jax import run
 
     if episodes < 1:
         raise ValueError(f"--episodes={episodes} is invalid: must be >= 1")
@@ -68,8 +68,8 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
     if not gym_envs.is_gym(name):
         raise ValueError(f"env.name={name!r}: this script replays gymnasium (host-loop) runs only")
     env = gym_envs.make_gym(name, episodes, seed=seed, **env_cfg)
-    actor = networks.Actor(env.action_size, tuple(cfg["algo"]["actor_hidden"]),
-                           cfg["algo"].get("compute_dtype", "float32"), bool(cfg["algo"].get("d2rl", False)))
+    algo_cfg, make_agent = run.algorithm(cfg)  # the run's own actor module, whatever its architecture keys
+    actor = make_agent(algo_cfg, env.observation_size, env.action_size).actor
     stats = loaded.obs_stats
     normalise = stats.normalize if cfg.get("normalize_obs", False) else (lambda x: x)
 

@@ -186,6 +186,28 @@ def test_a_resume_refuses_only_the_overrides_that_reshape_what_it_restores(tmp_p
         resume_config(saved("device_u", "pendulum", unroll_length=4), ["unroll_length=3"])
 
 
+def test_a_run_saved_before_a_fixed_key_existed_resumes_with_its_default(tmp_path):
+    """algo.d2rl came after runs existed: a config.yaml without it ran the plain networks, so a resume that says
+    algo.d2rl=false (as every config composed now does) is no change, and algo.d2rl=true is refused by name."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax import TQCConfig
+    from tqc_jax.run import check_resume_settings, resume_config
+
+    old = tmp_path / "old"
+    old.mkdir()
+    saved = OmegaConf.to_container(tiny_cfg(old), resolve=True)
+    del saved["algo"]["d2rl"]  # the run's config as written before the key existed
+    OmegaConf.save(OmegaConf.create(saved), old / "config.yaml")
+    assert TQCConfig().d2rl is False  # the value such a run had
+    assert resume_config(old, ["algo.d2rl=false"])["algo"]["d2rl"] is False
+    assert "d2rl" not in resume_config(old, [])["algo"]  # a plain resume: algorithm() takes the default
+    check_resume_settings(OmegaConf.load(old / "config.yaml"), tiny_cfg(old))  # a config composed now: d2rl false
+    with pytest.raises(ValueError, match=r"algo.d2rl=True differs from the run's algo.d2rl=False: the checkpoint's "
+                                         r"state has the run's shapes"):
+        resume_config(old, ["algo.d2rl=true"])
+
+
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
     run_dir = run(tiny_cfg(tmp_path / "r", "total_env_steps=256", "eval_every=256", "checkpoint_every=256"))
     before = (run_dir / "metrics.csv").read_text()

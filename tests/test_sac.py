@@ -73,3 +73,21 @@ def test_a_truncation_size_is_refused_by_name_for_sac(key):
         sac.init(key, sac.hparams._replace(n_dropped_per_critic=3.0))
     with pytest.raises(ValueError, match=r"hparams.gamma=1.5 is invalid"):
         sac.init(key, sac.hparams._replace(gamma=1.5))
+
+
+@pytest.mark.parametrize("make", ["sac", "tqc"])
+def test_d2rl_reaches_both_algorithms_networks(key, make):
+    """algo.d2rl builds D2RL's dense networks in SAC as in TQC: the second layers' kernels take [h, input] (32 +
+    OBS rows for the actor, 32 + OBS + ACT for every critic), and an update with them stays finite."""
+    from conftest import tiny_tqc
+
+    cfg = tiny_sac(d2rl=True) if make == "sac" else tiny_tqc(d2rl=True)
+    agent = agent_for(cfg)
+    state = agent.init(key)
+    actor = state.actor_params["params"]["MLP_0"]
+    critic = state.critic_params["params"]["critics"]["MLP_0"]
+    assert actor["Dense_1"]["kernel"].shape == (32 + OBS, 32) and actor["Dense_2"]["kernel"].shape == (32, 2 * ACT)
+    n = critic["Dense_0"]["kernel"].shape[0]
+    assert critic["Dense_1"]["kernel"].shape == (n, 32 + OBS + ACT, 32)
+    _, metrics = jit_update(cfg)(state, random_batch(jax.random.key(1)))
+    assert all(np.isfinite(np.asarray(v)).all() for v in metrics.values())

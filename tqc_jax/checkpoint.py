@@ -74,8 +74,8 @@ def restore(path: str | Path, template: Any) -> Any:
     for name, spec in abstract.items():  # orbax hands back the saved shapes, whatever was asked for
         if np.shape(flat[name]) != spec.shape:
             raise ValueError(f"checkpoint {path}: array {int(name)} has shape {np.shape(flat[name])}, this configuration's "
-                             f"state has {spec.shape}: it was saved with other settings (network sizes, buffer_capacity, "
-                             "num_envs or num_seeds)")
+                             f"state has {spec.shape}: it was saved with other settings (network sizes or algo.d2rl, "
+                             "buffer_capacity, num_envs or num_seeds)")
     restored = []
     for i, x in enumerate(leaves):
         value = jnp.asarray(flat[f"{i:05d}"]) if f"{i:05d}" in abstract else jnp.zeros(raw[i].shape, raw[i].dtype)
@@ -121,7 +121,7 @@ def restore_part(path: str | Path, template: Any, part: Callable[[Any], Any]) ->
         raise ValueError(f"checkpoint {path} does not match the template state: it holds {len(saved)} arrays, the "
                          f"template {len(expected)}; first difference at array {int(differ[0])} (saved "
                          f"{saved.get(differ[0])}, template {expected.get(differ[0])}): it was saved with other "
-                         "settings (network sizes, buffer_capacity, checkpoint_buffer, num_envs or num_seeds)")
+                         "settings (network sizes or algo.d2rl, buffer_capacity, checkpoint_buffer, num_envs or num_seeds)")
     wanted = {f"{i:05d}": raw[i] for i in numbers if np.prod(raw[i].shape) > 0}
     restore_args = {k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=spec.dtype) for k, spec in wanted.items()}
     flat = ocp.PyTreeCheckpointer().restore(Path(path).resolve(), args=ocp.args.PyTreeRestore(

@@ -1654,6 +1654,10 @@ def main() -> None:
 _STATE_SHAPE_KEYS = ("num_envs", "num_seeds", "algo.n_critics", "algo.n_quantiles",
                      "algo.critic_hidden", "algo.actor_hidden", "algo.critic_layer_norm", "algo.d2rl")
 
+# fixed keys added after runs existed: a saved config.yaml without one ran with this value (the field's default), so
+# a resume compares against it rather than against the missing key's None
+_ADDED_LATER = {"algo.d2rl": False}
+
 
 # what else a resume cannot change, and why: the checkpoint's state holds it (where the state's value would silently
 # win over the override), or the buffer and the networks were filled and trained under it
@@ -1696,7 +1700,7 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
     for key, why in fixed.items():
         if key == "num_envs" and host:
             continue  # a host run's checkpoint holds no env states
-        before, after = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
+        before, after = (OmegaConf.select(c, key, default=_ADDED_LATER.get(key)) for c in (saved, cfg))
         if before == after:
             continue
         if key.startswith("env.") and key[4:] not in saved_env:  # a mistyped key, or one of another env
