@@ -15,6 +15,7 @@ Named presets: `bipedal_walker`, `bipedal_walker_hardcore` and the MuJoCo v5 tas
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Any
 
@@ -90,15 +91,31 @@ def resolve(name: str, id: str | None = None, **kwargs: Any) -> tuple[str, dict[
     return gym_id, {**preset_kwargs, **kwargs}
 
 
+# BipedalWalker's reward on the step it falls (and LunarLander's on a crash), replacing that step's shaping reward
+FALL_PENALTY = -100.0
+
+
 class GymVectorEnv:
-    """`num_envs` copies of a gymnasium env, next-step auto-reset, actions in [-1, 1]."""
+    """`num_envs` copies of a gymnasium env, next-step auto-reset, actions in [-1, 1].
+
+    `fall_reward` (env.fall_reward; None: off): the reward the loop stores for a terminating step whose reward is
+    exactly FALL_PENALTY (-100: BipedalWalker's fall), e.g. -10 to make falling less feared while the walker
+    explores (a shaping some BipedalWalker solutions use; the TQC+ source did not). Only the training reward
+    changes: `episode_returns` (episodes.csv, the progress bar, every evaluation) stay the env's own, and a
+    terminating step with another reward (the walker reaching the end) or a -100 that does not terminate keeps its
+    reward."""
 
     is_host = True
 
     def __init__(self, env_id: str, num_envs: int, vectorization: str = "sync", episode_length: int | None = None,
-                 seed: int = 0, **make_kwargs: Any):
+                 seed: int = 0, fall_reward: float | None = None, **make_kwargs: Any):
         gym = _gymnasium()
         num_envs = count("num_envs", num_envs)
+        if fall_reward is not None and (isinstance(fall_reward, bool) or not isinstance(fall_reward, numbers.Real)
+                                        or not math.isfinite(fall_reward)):
+            raise ValueError(f"env.fall_reward={fall_reward!r} is invalid: must be a finite number, or null for the "
+                             f"env's own {FALL_PENALTY:g}")
+        self.fall_reward = None if fall_reward is None else float(fall_reward)
         if vectorization not in VECTORIZATION:
             raise ValueError(f"env.vectorization={vectorization!r} is invalid: must be one of {VECTORIZATION}")
         try:
@@ -178,8 +195,10 @@ class GymVectorEnv:
         truncated = np.asarray(truncated, bool) & valid
         ended = terminated | truncated
         reward = np.asarray(reward, np.float64)
-        self._return += np.where(valid, reward, 0.0)
+        self._return += np.where(valid, reward, 0.0)  # the env's own return, whatever the training reward
         self._length += valid
+        if self.fall_reward is not None:  # a fall's penalty replaced in the reward the loop stores, not in the return
+            reward = np.where(terminated & (reward == FALL_PENALTY), self.fall_reward, reward)
         out = dict(next_obs=np.asarray(obs, np.float32), reward=reward.astype(np.float32), terminated=terminated,
                    truncated=truncated, valid=valid, episode_returns=self._return[ended].copy(),
                    episode_lengths=self._length[ended].copy())

@@ -48,6 +48,71 @@ class Scripted(gym.Env):
 gym.register("TqcScripted-v0", entry_point=Scripted, max_episode_steps=5)
 
 
+class Falls(gym.Env):
+    """Reward 1 a step; episode k: k % 3 == 0 falls (terminates at t=3 with reward -100), k % 3 == 1 reaches its
+    goal (terminates at t=3 with reward 5), k % 3 == 2 gets -100 at t=2 without ending and runs into the limit (4)."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.episode, self.t = -1, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode, self.t = self.episode + 1, 0
+        return np.array([self.episode, 0.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        kind = self.episode % 3
+        terminated = kind in (0, 1) and self.t == 3
+        reward = -100.0 if (kind == 0 and terminated) or (kind == 2 and self.t == 2) else (5.0 if terminated else 1.0)
+        return np.array([self.episode, self.t], np.float32), reward, terminated, False, {}
+
+
+gym.register("TqcFalls-v0", entry_point=Falls, max_episode_steps=4)
+FALLS_RETURNS = {0: 2 - 100.0, 1: 2 + 5.0, 2: 3 - 100.0}  # the env's own return of each kind of episode
+
+
+@pytest.mark.parametrize("fall_reward", [None, -10.0])
+def test_fall_reward_replaces_only_a_terminating_fall_in_the_stored_reward_never_in_the_returns(fall_reward):
+    env = GymVectorEnv("TqcFalls-v0", num_envs=1, fall_reward=fall_reward)
+    env.reset(seed=0)
+    stored, returns, episode, t = [], [], 0, 0
+    for _ in range(3 * 5 + 1):  # three episodes (4, 4 and 5 steps with the auto-reset step each), then one more
+        step = env.step(np.zeros((1, 1), np.float32))
+        returns += list(step["episode_returns"])
+        if not step["valid"][0]:  # the auto-reset step: not a transition
+            episode, t = episode + 1, 0
+            continue
+        t += 1
+        stored.append((episode % 3, t, float(step["reward"][0]), bool(step["terminated"][0])))
+    fall = -100.0 if fall_reward is None else fall_reward
+    assert stored[:9] == [(0, 1, 1.0, False), (0, 2, 1.0, False), (0, 3, fall, True),
+                          (1, 1, 1.0, False), (1, 2, 1.0, False), (1, 3, 5.0, True),  # the goal's end kept
+                          (2, 1, 1.0, False), (2, 2, -100.0, False), (2, 3, 1.0, False)]  # a -100 that goes on kept
+    assert returns[:3] == [FALLS_RETURNS[0], FALLS_RETURNS[1], FALLS_RETURNS[2]]  # the env's own, either way
+
+
+def test_fall_reward_reaches_a_runs_env_and_its_logged_returns_stay_the_envs(tmp_path, monkeypatch):
+    made, real_init = [], GymVectorEnv.__init__
+
+    def init_spy(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self.fall_reward)
+
+    monkeypatch.setattr(GymVectorEnv, "__init__", init_spy)
+    run_dir = run(_cfg(tmp_path, "falls", "env.id=TqcFalls-v0", "num_envs=1", "env.fall_reward=-10",
+                       "total_env_steps=60", "warmup_steps=60", "eval_every=60", "checkpoint_every=60"))
+    assert made and set(made) == {-10.0}  # the training env and the eval env (whose returns are the env's too)
+    episodes = list(csv.DictReader((run_dir / "episodes.csv").open()))
+    assert len(episodes) >= 10
+    assert [float(r["return"]) for r in episodes] == [FALLS_RETURNS[k % 3] for k in range(len(episodes))]
+    for bad in ("nan", "true", "'x'"):
+        with pytest.raises(ValueError, match=rf"env.fall_reward=.* is invalid: must be a finite number, or null"):
+            run(_cfg(tmp_path, f"bad_{len(bad)}", "env.id=TqcFalls-v0", f"env.fall_reward={bad}"))
+
+
 def test_next_step_auto_reset_is_never_stored_and_termination_is_kept_apart():
     env = GymVectorEnv("TqcScripted-v0", num_envs=2)
     state = buffer.init(1000, (np.zeros(3), np.zeros(2), np.zeros(()), np.zeros(()), np.zeros(3)))

@@ -8,6 +8,7 @@ env:
   name: bipedal_walker
   vectorization: sync
   episode_length: null
+  fall_reward: null        # a number: the reward stored for a fall (a terminating -100); returns stay the env's
 num_envs: 1
 total_env_steps: 1000000
 normalize_obs: false
