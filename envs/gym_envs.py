@@ -103,14 +103,23 @@ class GymVectorEnv:
     explores (a shaping some BipedalWalker solutions use; the TQC+ source did not). Only the training reward
     changes: `episode_returns` (episodes.csv, the progress bar, every evaluation) stay the env's own, and a
     terminating step with another reward (the walker reaching the end) or a -100 that does not terminate keeps its
-    reward."""
+    reward.
+
+    `action_repeat` (env.action_repeat; default 1): each action is held for that many simulator steps (a frame skip,
+    as the on-device envs' EpisodeWrapper does), their rewards summed into one transition; a termination or a
+    time limit in an early sub-step ends the agent step there, with that sub-step's observation. The time limit
+    (`episode_length`, else the id's max_episode_steps) stays in simulator steps, so an episode lasts at most
+    ceil(limit / action_repeat) agent steps; every count the loop keeps (env steps, episode lengths, the update
+    ratio) is in agent steps, i.e. transitions, as on device. With `fall_reward`, a fall is an agent step that
+    terminates on a simulator step of reward exactly FALL_PENALTY; only that sub-step's -100 is replaced."""
 
     is_host = True
 
     def __init__(self, env_id: str, num_envs: int, vectorization: str = "sync", episode_length: int | None = None,
-                 seed: int = 0, fall_reward: float | None = None, **make_kwargs: Any):
+                 seed: int = 0, fall_reward: float | None = None, action_repeat: int = 1, **make_kwargs: Any):
         gym = _gymnasium()
         num_envs = count("num_envs", num_envs)
+        self.action_repeat = count("env.action_repeat", action_repeat)
         if fall_reward is not None and (isinstance(fall_reward, bool) or not isinstance(fall_reward, numbers.Real)
                                         or not math.isfinite(fall_reward)):
             raise ValueError(f"env.fall_reward={fall_reward!r} is invalid: must be a finite number, or null for the "
@@ -132,12 +141,13 @@ class GymVectorEnv:
         kwargs = dict(make_kwargs)
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
-        # the steps an episode may last (None: the id sets no limit)
+        # the simulator steps an episode may last (None: the id sets no limit)
         self.time_limit = episode_length if episode_length is not None else gym.registry[env_id].max_episode_steps
         mode = gym.vector.AutoresetMode.NEXT_STEP
+        wrappers = [_action_repeat(gym, self.action_repeat)] if self.action_repeat > 1 else None
         try:
             self.env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=vectorization,
-                                    vector_kwargs={"autoreset_mode": mode}, **kwargs)
+                                    vector_kwargs={"autoreset_mode": mode}, wrappers=wrappers, **kwargs)
         except TypeError as err:  # an `env.` option the simulator's constructor does not take
             if not make_kwargs or "argument" not in str(err):
                 raise
@@ -189,7 +199,7 @@ class GymVectorEnv:
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """One vector step. `next_obs[i]` is the true next obs of env i's transition where `valid[i]`;
         where not valid, env i was resetting and `next_obs[i]` is the first obs of its new episode."""
-        obs, reward, terminated, truncated, _ = self.env.step(self.scale_action(action))
+        obs, reward, terminated, truncated, info = self.env.step(self.scale_action(action))
         valid = ~self._ended
         terminated = np.asarray(terminated, bool) & valid
         truncated = np.asarray(truncated, bool) & valid
@@ -198,7 +208,10 @@ class GymVectorEnv:
         self._return += np.where(valid, reward, 0.0)  # the env's own return, whatever the training reward
         self._length += valid
         if self.fall_reward is not None:  # a fall's penalty replaced in the reward the loop stores, not in the return
-            reward = np.where(terminated & (reward == FALL_PENALTY), self.fall_reward, reward)
+            # the terminating simulator step's own reward (with action_repeat, the last of the summed sub-steps')
+            last = reward if self.action_repeat == 1 else np.asarray(info.get("last_reward", reward), np.float64)
+            fell = terminated & (last == FALL_PENALTY)
+            reward = np.where(fell, reward - last + self.fall_reward, reward)
         out = dict(next_obs=np.asarray(obs, np.float32), reward=reward.astype(np.float32), terminated=terminated,
                    truncated=truncated, valid=valid, episode_returns=self._return[ended].copy(),
                    episode_lengths=self._length[ended].copy())
@@ -211,20 +224,42 @@ class GymVectorEnv:
         self.env.close()
 
 
-def time_limit(name: str, id: str | None = None, episode_length: Any = None, **kwargs: Any) -> int | None:
-    """How many steps an episode of `make_gym(name, id=id, episode_length=episode_length)` may last, read
-    without making the env (a sweep's pre-check): `episode_length` where it is a positive integer, else the id's
-    registered `max_episode_steps`; None where that is unknown here (the id sets no limit; an id or an
-    episode_length that `make_gym` refuses itself; gymnasium not installed). Other options are ignored."""
+def _action_repeat(gym, repeat: int):
+    """A gymnasium wrapper factory for `make_vec(wrappers=...)`: each action held for `repeat` simulator steps
+    (GymVectorEnv's `action_repeat`). info["last_reward"] is the last sub-step's own reward (a fall's -100)."""
+
+    class ActionRepeat(gym.Wrapper):
+        def step(self, action):
+            total = 0.0
+            for _ in range(repeat):
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                total += float(reward)
+                if terminated or truncated:  # the episode ends in this sub-step: the agent step ends with it
+                    break
+            return obs, total, terminated, truncated, {**info, "last_reward": float(reward)}
+
+    return ActionRepeat
+
+
+def time_limit(name: str, id: str | None = None, episode_length: Any = None, action_repeat: Any = 1,
+               **kwargs: Any) -> int | None:
+    """How many agent steps an episode of `make_gym(name, id=id, episode_length=..., action_repeat=...)` may last,
+    read without making the env (a sweep's pre-check): ceil(limit / action_repeat), the limit being
+    `episode_length` where it is a positive integer, else the id's registered `max_episode_steps`; None where that
+    is unknown here (the id sets no limit; an id, episode_length or action_repeat that `make_gym` refuses itself;
+    gymnasium not installed). Other options are ignored."""
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, numbers.Integral) or action_repeat < 1:
+        return None
     if isinstance(episode_length, numbers.Integral) and not isinstance(episode_length, bool) and episode_length > 0:
-        return int(episode_length)
+        return -(-int(episode_length) // int(action_repeat))
     if episode_length is not None:
         return None
     try:
         gym_id, _ = resolve(name, id)
-        return _gymnasium().registry[gym_id].max_episode_steps
+        limit = _gymnasium().registry[gym_id].max_episode_steps
     except (ImportError, KeyError, ValueError):
         return None
+    return None if limit is None else -(-int(limit) // int(action_repeat))
 
 
 def make_gym(name: str, num_envs: int, id: str | None = None, vectorization: str = "sync",
@@ -232,7 +267,6 @@ def make_gym(name: str, num_envs: int, id: str | None = None, vectorization: str
              action_repeat: int = 1, **kwargs: Any) -> GymVectorEnv:
     if backend is not None:
         raise ValueError(f"env.backend={backend!r} is invalid for gymnasium environments: must be null")
-    if action_repeat != 1:
-        raise ValueError(f"env.action_repeat={action_repeat!r} is invalid for gymnasium environments: must be 1")
     gym_id, make_kwargs = resolve(name, id, **kwargs)
-    return GymVectorEnv(gym_id, num_envs, vectorization, episode_length, seed, **make_kwargs)
+    return GymVectorEnv(gym_id, num_envs, vectorization, episode_length, seed, action_repeat=action_repeat,
+                        **make_kwargs)

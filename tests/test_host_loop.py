@@ -113,6 +113,140 @@ def test_fall_reward_reaches_a_runs_env_and_its_logged_returns_stay_the_envs(tmp
             run(_cfg(tmp_path, f"bad_{len(bad)}", "env.id=TqcFalls-v0", f"env.fall_reward={bad}"))
 
 
+class Counts(gym.Env):
+    """Simulator step t of an episode (from 1) gives reward t + 10·action and obs (episode, t); even episodes
+    terminate at t=5, odd ones run into the time limit (7). Every applied action is recorded."""
+
+    applied: list = []
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.episode, self.t = -1, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode, self.t = self.episode + 1, 0
+        return np.array([self.episode, 0.0], np.float32), {}
+
+    def step(self, action):
+        Counts.applied.append(float(action[0]))
+        self.t += 1
+        terminated = self.episode % 2 == 0 and self.t == 5
+        return np.array([self.episode, self.t], np.float32), self.t + 10.0 * float(action[0]), terminated, False, {}
+
+
+gym.register("TqcCounts-v0", entry_point=Counts, max_episode_steps=7)
+
+
+def _transitions(env, actions):
+    """(obs, action, reward, next obs, terminated, truncated) of every stored step of `actions` (one env)."""
+    obs, rows = env.reset(seed=0), []
+    for a in actions:
+        step = env.step(np.full((1, 1), a, np.float32))
+        if step["valid"][0]:
+            rows.append((tuple(obs[0]), a, float(step["reward"][0]), tuple(step["next_obs"][0]),
+                         bool(step["terminated"][0]), bool(step["truncated"][0]), list(step["episode_lengths"])))
+        obs = step["next_obs"]
+    return rows
+
+
+@pytest.mark.parametrize("repeat, vectorization", [(2, "sync"), (3, "sync"), (2, "async")])
+def test_action_repeat_holds_each_action_sums_its_rewards_and_ends_at_an_early_sub_step(repeat, vectorization):
+    """Against the same env stepped one simulator step at a time, each action given `repeat` times by hand: an agent
+    step's reward is the sum of its sub-steps', its next obs the last sub-step's, and an episode that ends in an
+    early sub-step (a termination at t=5, the time limit at t=7) ends the agent step there, with its flag."""
+    actions = np.round(np.linspace(-1.0, 1.0, 23), 3)
+    Counts.applied = []
+    env = GymVectorEnv("TqcCounts-v0", num_envs=1, vectorization=vectorization, action_repeat=repeat)
+    assert env.action_repeat == repeat and env.time_limit == 7  # the limit stays in simulator steps
+    got = _transitions(env, actions)
+    applied = list(Counts.applied)  # (sync: this process's env; the reference's below appends too)
+    env.close()
+    plain = GymVectorEnv("TqcCounts-v0", num_envs=1)
+    sim, expected, ended = plain.reset(seed=0), [], False
+    for a in actions:  # the reference: simulator steps by hand, grouped
+        if ended:  # the agent step after an episode's end is its reset step (the action unused), as in one step
+            sim, ended = plain.step(np.full((1, 1), a, np.float32))["next_obs"], False
+            continue
+        first, total, length = sim, 0.0, 0
+        while not ended and length < repeat:
+            step = plain.step(np.full((1, 1), a, np.float32))
+            total, length, sim = total + float(step["reward"][0]), length + 1, step["next_obs"]
+            ended = bool(step["terminated"][0] or step["truncated"][0])
+        expected.append((tuple(first[0]), a, total, tuple(sim[0]), bool(step["terminated"][0]),
+                         bool(step["truncated"][0])))
+    plain.close()
+    assert len(got) >= 8 and len(expected) >= len(got)
+    drop = lambda rows: [r[:2] + r[3:6] for r in rows]  # noqa: E731  (the reward compared apart: float32 sums)
+    assert drop(got) == drop(expected[: len(got)])
+    np.testing.assert_allclose([g[2] for g in got], [e[2] for e in expected[: len(got)]], rtol=1e-6)
+    steps = -(-5 // repeat), -(-7 // repeat)  # agent steps of a terminated and of a truncated episode
+    ends = [(g[4], g[5], g[6]) for g in got if g[4] or g[5]]
+    assert ends[:2] == [(True, False, [steps[0]]), (False, True, [steps[1]])]  # lengths counted in agent steps
+    if vectorization == "sync":
+        held = [r[1] for r in got for _ in range(int(r[3][1] - r[0][1]))]  # an agent step's action, per sub-step
+        # each action applied to every sub-step it holds
+        assert len(held) > len(got) and applied == pytest.approx(held, abs=1e-6)
+    with pytest.raises(ValueError, match=r"env.action_repeat=0 is invalid: must be a positive integer"):
+        GymVectorEnv("TqcCounts-v0", num_envs=1, action_repeat=0)
+
+
+@pytest.mark.parametrize("repeat", [2, 3])
+def test_with_action_repeat_fall_reward_replaces_only_the_falling_sub_steps_penalty(repeat):
+    """Falls at repeat 2: sub-steps (1, 1) then (-100, terminating), so the fall's agent step is -100 alone; at
+    repeat 3 it is 1 + 1 − 100. Only the −100 becomes fall_reward; a goal's end and a −100 that goes on are summed
+    as they are, and the returns stay the env's own."""
+    env = GymVectorEnv("TqcFalls-v0", num_envs=1, fall_reward=-10.0, action_repeat=repeat)
+    env.reset(seed=0)
+    stored, returns = [], []
+    for _ in range(12):
+        step = env.step(np.zeros((1, 1), np.float32))
+        returns += list(step["episode_returns"])
+        if step["valid"][0]:
+            stored.append((float(step["reward"][0]), bool(step["terminated"][0])))
+    env.close()
+    if repeat == 2:  # falls: (1+1), (fall); goal: (1+1), (5); a -100 on: (1-100), (1+1) into the limit 4
+        assert stored[:6] == [(2.0, False), (-10.0, True), (2.0, False), (5.0, True), (-99.0, False), (2.0, False)]
+    else:  # falls: (1+1+fall); goal: (1+1+5); a -100 on: (1-100+1), (1) into the limit 4
+        assert stored[:4] == [(2.0 - 10.0, True), (7.0, True), (-98.0, False), (1.0, False)]
+    assert returns[:3] == [FALLS_RETURNS[0], FALLS_RETURNS[1], FALLS_RETURNS[2]]
+
+
+def test_action_repeat_reaches_a_runs_envs_and_its_counts_are_agent_steps(tmp_path, monkeypatch):
+    """env.action_repeat=2 through `run`: the training and eval envs hold it; episodes.csv's lengths and env steps
+    count agent steps (TqcScripted's 3-step terminations take 2, its 5-step limit 3), so env steps end at the
+    budget of agent steps; the n-step check reads the limit in agent steps; a config saved before the key existed
+    resumes as action_repeat 1 and cannot change it."""
+    from omegaconf import OmegaConf
+
+    from tqc_jax.run import check_resume_settings
+
+    made, real_init = [], GymVectorEnv.__init__
+
+    def init_spy(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self.action_repeat)
+
+    monkeypatch.setattr(GymVectorEnv, "__init__", init_spy)
+    run_dir = run(_cfg(tmp_path, "repeat", "env.action_repeat=2", "num_envs=1", "total_env_steps=40",
+                       "warmup_steps=40", "eval_every=40", "checkpoint_every=40"))
+    assert made and set(made) == {2}
+    episodes = list(csv.DictReader((run_dir / "episodes.csv").open()))
+    assert [int(r["length"]) for r in episodes] == [2 if k % 2 == 0 else 3 for k in range(len(episodes))]
+    assert [int(r["env_steps"]) for r in episodes] == list(np.cumsum([int(r["length"]) for r in episodes]))
+    assert int(list(csv.DictReader((run_dir / "metrics.csv").open()))[-1]["env_steps"]) == 40
+    with pytest.raises(ValueError, match=r"n_step=4 is invalid: must be <= the episode's time limit 3 in agent steps"):
+        run(_cfg(tmp_path, "n4", "env.action_repeat=2", "n_step=4"))  # 5 simulator steps over 2
+    run(_cfg(tmp_path, "n3", "env.action_repeat=2", "n_step=3", "total_env_steps=8", "warmup_steps=8",
+             "eval_every=8", "checkpoint_every=8"))  # ceil(5 / 2) agent steps: allowed
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    del saved.env["action_repeat"]  # the run's config as written before the key existed
+    check_resume_settings(saved, _cfg(tmp_path, "repeat"))  # a config composed now says 1: no change
+    with pytest.raises(ValueError, match=r"env.action_repeat=2: the run's env has no setting 'action_repeat'"):
+        check_resume_settings(saved, _cfg(tmp_path, "repeat", "env.action_repeat=2"))
+
+
 def test_next_step_auto_reset_is_never_stored_and_termination_is_kept_apart():
     env = GymVectorEnv("TqcScripted-v0", num_envs=2)
     state = buffer.init(1000, (np.zeros(3), np.zeros(2), np.zeros(()), np.zeros(()), np.zeros(3)))
@@ -894,6 +1028,46 @@ def test_render_of_a_gym_run_is_a_video_of_its_policys_episode(lanes_run, tmp_pa
     first = np.asarray(Image.fromarray(ref_frames[0]).resize((320, 320)), np.float64)
     assert np.abs(frames[0] - first).mean() < 8  # the reference's first frame, up to the GIF's palette
     assert any(np.abs(f - frames[0]).mean() > 1 for f in frames[1:])  # and the pendulum moves
+
+
+def test_render_with_action_repeat_holds_each_action_and_plays_at_real_speed(lanes_run, tmp_path):
+    """The lanes run's config with env.action_repeat=2 (its policy does not depend on it): the render steps Pendulum
+    with each policy action held for 2 simulator steps, one frame per agent step (100 steps and 101 frames for the
+    200-step limit) shown at 15 fps, so the GIF still plays 6.7 s; its return is the env's, summed over sub-steps."""
+    import shutil
+
+    from omegaconf import OmegaConf
+    from PIL import Image
+
+    from tqc_jax import load_policy
+    from tqc_jax.evaluate import evaluate
+
+    run_dir = tmp_path / "lanes"
+    shutil.copytree(lanes_run[0], run_dir)
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    cfg.env.action_repeat = 2
+    OmegaConf.save(cfg, run_dir / "config.yaml")
+    render = evaluate(run_dir, episodes=1, render=True, seed=5, lane=1)["render"]
+    policy = load_policy(run_dir, lane=1)
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=5)
+    ref_return, agent_steps, ended = 0.0, 0, False
+    while not ended:
+        action = 2.0 * np.asarray(policy(obs[None].astype(np.float32)))[0]
+        agent_steps += 1
+        for _ in range(2):
+            obs, reward, terminated, truncated, _ = env.step(action)
+            ref_return += float(reward)
+            if ended := terminated or truncated:
+                break
+    env.close()
+    assert agent_steps == render["steps"] == 100 and render["episode_return"] == pytest.approx(ref_return, rel=1e-4)
+    video = Image.open(run_dir / render["video"])
+    ms = 0
+    for i in range(video.n_frames):
+        video.seek(i)
+        ms += video.info["duration"]
+    assert ms == 6730  # 101 frames at 15 fps, in the GIF's 10-ms steps
 
 
 @pytest.mark.parametrize("fps,every", [(30, 1), (50, 1), (20, 1), (67, 2), (125, 3), (500, 10)])

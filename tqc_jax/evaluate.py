@@ -180,14 +180,15 @@ def _render_gym(run_dir: Path, env_cfg: dict, trainer, state, seed: int, suffix:
         while True:
             out = env.step(np.asarray(policy(obs)))
             episode["steps"] += 1
-            episode["return"] += float(out["reward"][0])
             yield single.render()
             if out["terminated"][0] or out["truncated"][0]:
+                episode["return"] = float(out["episode_returns"][0])  # the env's own (not env.fall_reward's)
                 return
             obs = out["next_obs"]
 
     try:
-        fps = float(single.metadata.get("render_fps") or 30)
+        # a frame per agent step: with env.action_repeat=k, every k-th simulator frame, shown at 1/k the rate
+        fps = float(single.metadata.get("render_fps") or 30) / env.action_repeat
         video = _save_frames(frames(), fps, run_dir, suffix)
     except Exception as err:  # pygame missing (gymnasium's DependencyNotInstalled), no OpenGL backend, ...
         print(f"render: no video, env={env_cfg['name']}'s renderer is unavailable here ({type(err).__name__}: {err})",

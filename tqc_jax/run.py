@@ -133,10 +133,12 @@ def loop_configs(cfg: Any, training: bool = True) -> tuple[Any, Callable, Any]:
         host_fields = {f.name for f in dataclasses.fields(HostConfig)}
         host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
         host_loop.check_lane_hparams(host_cfg, algo_cfg)
-        limit = gym_envs.time_limit(env_cfg["name"], env_cfg.get("id"), env_cfg.get("episode_length"))
+        limit = gym_envs.time_limit(env_cfg["name"], env_cfg.get("id"), env_cfg.get("episode_length"),
+                                    env_cfg.get("action_repeat", 1))
         if training and limit is not None and host_cfg.n_step > limit:  # known without an env (a sweep's points)
             raise ValueError(f"n_step={host_cfg.n_step} is invalid: must be <= the episode's time limit {limit} "
-                             "(env.episode_length, else the gymnasium id's max_episode_steps)")
+                             "in agent steps (env.episode_length, else the gymnasium id's max_episode_steps, in "
+                             "simulator steps, over env.action_repeat)")
         return algo_cfg, make_agent, host_cfg
     _refuse_other_loops_keys(cfg, HostConfig, TrainConfig, "on-device (JAX) environments")
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -1656,7 +1658,7 @@ _STATE_SHAPE_KEYS = ("num_envs", "num_seeds", "algo.n_critics", "algo.n_quantile
 
 # fixed keys added after runs existed: a saved config.yaml without one ran with this value (the field's default), so
 # a resume compares against it rather than against the missing key's None
-_ADDED_LATER = {"algo.d2rl": False}
+_ADDED_LATER = {"algo.d2rl": False, "env.action_repeat": 1}
 
 
 # what else a resume cannot change, and why: the checkpoint's state holds it (where the state's value would silently
