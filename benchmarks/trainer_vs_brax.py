@@ -626,7 +626,8 @@ def plot(results: list[dict], out: Path) -> list[Path]:
             xs = [_known_s(p) for p in r["curve"]]
             ys = [p["eval_return"] for p in r["curve"]]
             style = "--" if r["impl"].startswith("brax") else "-"
-            ax.plot(xs, ys, style, marker=".", label=r["file"] + (f" ({r.get('device', '?')})" if mixed else ""))
+            label = r["file"] + (f" ({r['eval_device']} eval)" if r.get("eval_device") else "")  # as the summary's
+            ax.plot(xs, ys, style, marker=".", label=label + (f" ({r.get('device', '?')})" if mixed else ""))
         ax.set_xlabel("wall-clock from start until the return was known, s (compilation and evaluation included)")
         ax.set_ylabel("eval return (deterministic, mean of episodes)")
         ax.set_title(f"{task}: return vs wall-clock ({', '.join(cards) if cards else '?'})")
