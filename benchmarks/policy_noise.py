@@ -89,9 +89,10 @@ def replay(run_dir: str | Path, step: int, scales: list[float], episodes: int, s
                 key, sub = jax.random.split(key)
                 out = env.step(np.asarray(act(loaded.agent.actor_params, jnp.asarray(obs), sub, jnp.float32(scale))))
                 live = out["valid"] & ~done
-                ret[live] += out["reward"][live]
+                ret[live] += out["env_reward"][live]  # the env's own (not env.fall_reward's), as evaluations report
                 length[live] += 1
-                fell |= live & out["terminated"] & (out["reward"] <= fall_reward)
+                # the terminating simulator step's own reward (with env.action_repeat, not the sub-steps' sum)
+                fell |= live & out["terminated"] & (out["last_reward"] <= fall_reward)
                 done |= live & (out["terminated"] | out["truncated"])
                 obs = out["next_obs"]
             rows += [dict(step=step, scale=scale, episode=i, env_seed=seed + i, ret=float(ret[i]),

@@ -119,18 +119,8 @@ class GymVectorEnv:
                  seed: int = 0, fall_reward: float | None = None, action_repeat: int = 1, **make_kwargs: Any):
         gym = _gymnasium()
         num_envs = count("num_envs", num_envs)
-        self.action_repeat = count("env.action_repeat", action_repeat)
-        if fall_reward is not None and (isinstance(fall_reward, bool) or not isinstance(fall_reward, numbers.Real)
-                                        or not math.isfinite(fall_reward)):
-            raise ValueError(f"env.fall_reward={fall_reward!r} is invalid: must be a finite number, or null for the "
-                             f"env's own {FALL_PENALTY:g}")
-        self.fall_reward = None if fall_reward is None else float(fall_reward)
-        if vectorization not in VECTORIZATION:
-            raise ValueError(f"env.vectorization={vectorization!r} is invalid: must be one of {VECTORIZATION}")
-        try:
-            episode_length = None if episode_length is None else count("env.episode_length", episode_length)
-        except ValueError as err:
-            raise ValueError(f"{err} or null (null keeps the id's own time limit)") from None
+        episode_length, self.fall_reward, self.action_repeat = check_options(vectorization, episode_length,
+                                                                             fall_reward, action_repeat)
         if "max_episode_steps" in make_kwargs:  # gymnasium.make's own limit, which `time_limit` would not know
             raise ValueError(f"env.max_episode_steps={make_kwargs['max_episode_steps']!r} is not an option here: "
                              "the time limit is env.episode_length (null keeps the id's own)")
@@ -198,7 +188,9 @@ class GymVectorEnv:
 
     def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
         """One vector step. `next_obs[i]` is the true next obs of env i's transition where `valid[i]`;
-        where not valid, env i was resetting and `next_obs[i]` is the first obs of its new episode."""
+        where not valid, env i was resetting and `next_obs[i]` is the first obs of its new episode. `reward` is
+        the reward to store (float32, fall_reward's where it applies); `env_reward` the env's own (float64, summed
+        over an action's sub-steps) and `last_reward` its last simulator step's own (a fall's -100)."""
         obs, reward, terminated, truncated, info = self.env.step(self.scale_action(action))
         valid = ~self._ended
         terminated = np.asarray(terminated, bool) & valid
@@ -207,14 +199,14 @@ class GymVectorEnv:
         reward = np.asarray(reward, np.float64)
         self._return += np.where(valid, reward, 0.0)  # the env's own return, whatever the training reward
         self._length += valid
+        env_reward = reward
+        # the last simulator step's own reward (with action_repeat, the last of the summed sub-steps': a fall's -100)
+        last = reward if self.action_repeat == 1 else np.asarray(info.get("last_reward", reward), np.float64)
         if self.fall_reward is not None:  # a fall's penalty replaced in the reward the loop stores, not in the return
-            # the terminating simulator step's own reward (with action_repeat, the last of the summed sub-steps')
-            last = reward if self.action_repeat == 1 else np.asarray(info.get("last_reward", reward), np.float64)
-            fell = terminated & (last == FALL_PENALTY)
-            reward = np.where(fell, reward - last + self.fall_reward, reward)
+            reward = np.where(terminated & (last == FALL_PENALTY), reward - last + self.fall_reward, reward)
         out = dict(next_obs=np.asarray(obs, np.float32), reward=reward.astype(np.float32), terminated=terminated,
                    truncated=truncated, valid=valid, episode_returns=self._return[ended].copy(),
-                   episode_lengths=self._length[ended].copy())
+                   episode_lengths=self._length[ended].copy(), env_reward=env_reward, last_reward=last)
         self._return[ended] = 0.0
         self._length[ended] = 0
         self._ended = ended
@@ -222,6 +214,25 @@ class GymVectorEnv:
 
     def close(self) -> None:
         self.env.close()
+
+
+def check_options(vectorization: Any = "sync", episode_length: Any = None, fall_reward: Any = None,
+                  action_repeat: Any = 1) -> tuple[int | None, float | None, int]:
+    """The loop's own env options checked as GymVectorEnv checks them, without making an env (a sweep's
+    pre-check): an error naming the field, the value and what is allowed; else (episode_length, fall_reward,
+    action_repeat) as plain Python values."""
+    if vectorization not in VECTORIZATION:
+        raise ValueError(f"env.vectorization={vectorization!r} is invalid: must be one of {VECTORIZATION}")
+    try:
+        episode_length = None if episode_length is None else count("env.episode_length", episode_length)
+    except ValueError as err:
+        raise ValueError(f"{err} or null (null keeps the id's own time limit)") from None
+    if fall_reward is not None and (isinstance(fall_reward, bool) or not isinstance(fall_reward, numbers.Real)
+                                    or not math.isfinite(fall_reward)):
+        raise ValueError(f"env.fall_reward={fall_reward!r} is invalid: must be a finite number, or null for the "
+                         f"env's own {FALL_PENALTY:g}")
+    fall_reward = None if fall_reward is None else float(fall_reward)
+    return episode_length, fall_reward, count("env.action_repeat", action_repeat)
 
 
 def _action_repeat(gym, repeat: int):

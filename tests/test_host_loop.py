@@ -13,7 +13,7 @@ import pytest
 from envs.gym_envs import GymVectorEnv
 from tqc_jax import buffer
 from tqc_jax.host_loop import fill_packed
-from tqc_jax.run import run
+from tqc_jax.run import check_sweep, run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -243,8 +243,49 @@ def test_action_repeat_reaches_a_runs_envs_and_its_counts_are_agent_steps(tmp_pa
     saved = OmegaConf.load(run_dir / "config.yaml")
     del saved.env["action_repeat"]  # the run's config as written before the key existed
     check_resume_settings(saved, _cfg(tmp_path, "repeat"))  # a config composed now says 1: no change
-    with pytest.raises(ValueError, match=r"env.action_repeat=2: the run's env has no setting 'action_repeat'"):
+    with pytest.raises(ValueError, match=r"env.action_repeat=2 differs from the run's env.action_repeat=1: the env's "
+                                         r"settings define the task"):  # the value it ran with, named
         check_resume_settings(saved, _cfg(tmp_path, "repeat", "env.action_repeat=2"))
+    for key, good, bad, allowed in (("env.action_repeat", "2", "0", "a positive integer"),  # a sweep's pre-check
+                                    ("env.episode_length", "4", "0", "a positive integer or null"),
+                                    ("env.fall_reward", "-10", "nan", "a finite number, or null")):
+        with pytest.raises(SystemExit, match=rf"job 1 \(.*{key}={bad}\): {key}={bad} is invalid: must be {allowed}"):
+            check_sweep(["-m", "env=gym", "env.id=TqcScripted-v0", f"{key}={good},{bad}"])
+
+
+@pytest.mark.parametrize("name", ["gym", "bipedal_walker", "bipedal_walker_hardcore", "humanoid_v5", "walker2d_v5",
+                                  "halfcheetah_v5", "ant_v5", "hopper_v5", "pendulum_v1"])
+def test_every_gymnasium_preset_takes_the_loops_env_options_as_plain_overrides(name):
+    """env.action_repeat and env.fall_reward are keys of every gymnasium env group, so the README's plain
+    `env.action_repeat=2` composes (Hydra refuses an override of a key a group lacks without `+`)."""
+    from hydra import compose, initialize_config_dir
+
+    from envs.gym_envs import GYM_PRESETS
+
+    assert set(GYM_PRESETS) | {"gym"} == {"gym", "bipedal_walker", "bipedal_walker_hardcore", "humanoid_v5",
+                                          "walker2d_v5", "halfcheetah_v5", "ant_v5", "hopper_v5", "pendulum_v1"}
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base=None):
+        cfg = compose("config", overrides=[f"env={name}", "env.action_repeat=2", "env.fall_reward=-10"])
+        default = compose("config", overrides=[f"env={name}"])
+    assert (cfg.env.action_repeat, cfg.env.fall_reward) == (2, -10)
+    assert (default.env.action_repeat, default.env.fall_reward) == (1, None)
+
+
+def test_policy_noise_counts_a_fall_and_the_envs_return_with_action_repeat_and_fall_reward(tmp_path):
+    """benchmarks/policy_noise.py on a TqcFalls run with env.action_repeat=3 and env.fall_reward=-10: every replayed
+    env's first episode falls in its first agent step (1 + 1 − 100 over 3 simulator steps), so it is a fall of
+    length 1 whose return is the env's own −98 (not −8 with the −100 replaced, nor a missed fall on the sum)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("policy_noise", REPO / "benchmarks" / "policy_noise.py")
+    policy_noise = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(policy_noise)
+    run_dir = run(_cfg(tmp_path, "pn", "env.id=TqcFalls-v0", "num_envs=1", "env.fall_reward=-10",
+                       "env.action_repeat=3", "total_env_steps=40", "warmup_steps=40", "eval_every=40",
+                       "checkpoint_every=40"))
+    rows = policy_noise.replay(run_dir, 40, [0.0, 1.0], episodes=2, seed=0)
+    # the second scale resets the same envs into their second episode, which reaches its goal (1 + 1 + 5): no fall
+    assert [(r["ret"], r["length"], r["fell"]) for r in rows] == [(FALLS_RETURNS[0], 1, 1)] * 2 + [(7.0, 1, 0)] * 2
 
 
 def test_next_step_auto_reset_is_never_stored_and_termination_is_kept_apart():

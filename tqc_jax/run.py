@@ -133,6 +133,8 @@ def loop_configs(cfg: Any, training: bool = True) -> tuple[Any, Callable, Any]:
         host_fields = {f.name for f in dataclasses.fields(HostConfig)}
         host_cfg = HostConfig(**{k: cfg[k] for k in host_fields if k in cfg})
         host_loop.check_lane_hparams(host_cfg, algo_cfg)
+        gym_envs.check_options(env_cfg.get("vectorization", "sync"), env_cfg.get("episode_length"),
+                               env_cfg.get("fall_reward"), env_cfg.get("action_repeat", 1))  # a sweep's points too
         limit = gym_envs.time_limit(env_cfg["name"], env_cfg.get("id"), env_cfg.get("episode_length"),
                                     env_cfg.get("action_repeat", 1))
         if training and limit is not None and host_cfg.n_step > limit:  # known without an env (a sweep's points)
@@ -1705,7 +1707,8 @@ def check_resume_settings(saved: Any, cfg: Any) -> None:
         before, after = (OmegaConf.select(c, key, default=_ADDED_LATER.get(key)) for c in (saved, cfg))
         if before == after:
             continue
-        if key.startswith("env.") and key[4:] not in saved_env:  # a mistyped key, or one of another env
+        if key.startswith("env.") and key[4:] not in saved_env and key not in _ADDED_LATER:  # a mistyped key, or
+            # one of another env (a key added later had its default there, which the message below names)
             raise ValueError(f"{key}={_plain(after)!r}: the run's env has no setting {key[4:]!r} (its settings: "
                              f"{', '.join(sorted(map(str, saved_env)))}), and a resume cannot add one")
         raise ValueError(f"{key}={_plain(after)!r} differs from the run's {key}={_plain(before)!r}: {why}, "

@@ -6,6 +6,8 @@ env:
   name: walker2d_v5
   vectorization: sync
   episode_length: null
+  fall_reward: null        # a number: the reward stored for a fall (a terminating -100); returns stay the env's
+  action_repeat: 1         # each action held for k simulator steps, rewards summed (a frame skip); counts stay agent steps
 num_envs: 1
 total_env_steps: 1000000
 normalize_obs: false
