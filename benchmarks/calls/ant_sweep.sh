@@ -7,6 +7,9 @@
 # rates and gamma are traced settings, so their variants read the same programs; the shape changes compile their own.
 # EVAL_S: seconds between evaluations (default 5). Each 128 x 1,000-step evaluation counts in the minute; every 5 s
 # they took 20% of a 63-s run (session 10), every 10 s about half that, at half the curve's resolution.
+# EVAL_DEVICE=cpu: every run evaluates on the host's CPU beside training (eval_device=cpu; session 36: +26-31% env
+# steps and a higher best by 60 s on 4 of 4 seeds of E). E's variants with it, seed 0:
+#   EVAL_DEVICE=cpu RUNS="ant:E:positional:0,ant:E/num_envs=1024/updates_per_step=16:positional:0,ant:E/batch_size=1024/updates_per_step=64:positional:0,ant:E/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-3:positional:0,ant:E/gamma=0.997:positional:0" bash benchmarks/calls/ant_sweep.sh
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 B=${B:-62}
@@ -14,7 +17,7 @@ RUNS=${RUNS:-"ant:C:positional:1,ant:C/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-
 for spec in ${RUNS//,/ }; do  # one at a time, so a call that runs long still returns the runs it finished
   if [ $SECONDS -gt ${STOP_AFTER:-470} ]; then echo "skipped $spec: $SECONDS s gone"; continue; fi
   python benchmarks/trainer_vs_brax.py ours --runs "$spec" --budget-s $B --eval-every-s ${EVAL_S:-5} \
-    --compilation-cache /tmp/tqc_cc --out $OUT/ant >> $OUT/logs/ant.log 2>&1
+    ${EVAL_DEVICE:+--eval-device $EVAL_DEVICE} --compilation-cache /tmp/tqc_cc --out $OUT/ant >> $OUT/logs/ant.log 2>&1
   tail -1 $OUT/ant/summary_ours.md
 done
 python benchmarks/trainer_vs_brax.py plot $OUT/ant --out $OUT/ant > /dev/null 2>&1; tail -8 $OUT/ant/summary_plot.md
