@@ -48,9 +48,8 @@ class Scripted(gym.Env):
 gym.register("TqcScripted-v0", entry_point=Scripted, max_episode_steps=5)
 
 
-class Falls(gym.Env):
-    """Reward 1 a step; episode k: k % 3 == 0 falls (terminates at t=3 with reward -100), k % 3 == 1 reaches its
-    goal (terminates at t=3 with reward 5), k % 3 == 2 gets -100 at t=2 without ending and runs into the limit (4)."""
+class _Episodes(gym.Env):
+    """obs = (episode id, t), one action in [-1, 1]; `step` is the subclass's script."""
 
     def __init__(self):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
@@ -61,6 +60,11 @@ class Falls(gym.Env):
         super().reset(seed=seed)
         self.episode, self.t = self.episode + 1, 0
         return np.array([self.episode, 0.0], np.float32), {}
+
+
+class Falls(_Episodes):
+    """Reward 1 a step; episode k: k % 3 == 0 falls (terminates at t=3 with reward -100), k % 3 == 1 reaches its
+    goal (terminates at t=3 with reward 5), k % 3 == 2 gets -100 at t=2 without ending and runs into the limit (4)."""
 
     def step(self, action):
         self.t += 1
@@ -113,21 +117,11 @@ def test_fall_reward_reaches_a_runs_env_and_its_logged_returns_stay_the_envs(tmp
             run(_cfg(tmp_path, f"bad_{len(bad)}", "env.id=TqcFalls-v0", f"env.fall_reward={bad}"))
 
 
-class Counts(gym.Env):
+class Counts(_Episodes):
     """Simulator step t of an episode (from 1) gives reward t + 10·action and obs (episode, t); even episodes
     terminate at t=5, odd ones run into the time limit (7). Every applied action is recorded."""
 
     applied: list = []
-
-    def __init__(self):
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.episode, self.t = -1, 0
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.episode, self.t = self.episode + 1, 0
-        return np.array([self.episode, 0.0], np.float32), {}
 
     def step(self, action):
         Counts.applied.append(float(action[0]))
