@@ -709,6 +709,7 @@ def test_both_walker_presets_select_tqc_plus_with_one_shared_set_of_settings():
     assert easy == plus  # the preset's algorithm is tqc_plus ...
     assert paper["utd"] != easy["utd"] and paper["warmup_steps"] != easy["warmup_steps"]  # ... and algo= still wins
     assert easy["utd"] > 1 and easy["batch_size_start"] < easy["batch_size"]
+    assert easy["n_step"] == 3 and paper["n_step"] == 3  # the presets' 3-step returns, under algo=tqc too
     assert easy.pop("env") == {**hard.pop("env"), "name": "bipedal_walker"}
     assert easy == hard
 

@@ -369,7 +369,13 @@ def test_an_env_preset_run_under_another_algo_names_the_tuned_settings_it_keeps(
         "(droq: 0.0003), algo.critic_lr=0.0006 (droq: 0.0003), algo.alpha_lr=0.0006 (droq: 0.0003), "
         "algo.n_dropped_per_critic=5 (droq: 2), warmup_steps=8192 (droq: 5000), learning_starts=8192 (droq: 5000); "
         "override them for algo=droq's own")
-    assert note("algo=droq", "env=bipedal_walker") is None
+    # the walker presets are tuned for the algorithm their defaults list picks (tqc_plus), not for algo=tqc
+    assert note("env=bipedal_walker") is None and note("algo=tqc_plus", "env=bipedal_walker_hardcore") is None
+    for algo in ("droq", "tqc"):
+        assert note(f"algo={algo}", "env=bipedal_walker") == (
+            f"note: env=bipedal_walker's preset is tuned for algo=tqc_plus, and this algo={algo} run keeps its "
+            f"n_step=3 ({algo}: 1); override them for algo={algo}'s own")
+    assert note("algo=droq", "env=bipedal_walker", "n_step=1") is None
 
 
 def test_only_the_packages_own_checks_become_config_errors():

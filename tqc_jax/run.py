@@ -673,19 +673,24 @@ def check_run_settings(cfg: dict, notes: bool = True) -> None:
 
 
 def preset_note(choices: Any, cfg: dict) -> str | None:
-    """The note for an env preset tuned for algo=tqc (the presets' `algo.*` keys) run under another algo preset:
-    the env preset's settings that the run keeps and that differ from the chosen algo preset's own (env presets
-    win over algo presets: `algo=sac env=ant` keeps ant's LayerNorm critics, 6e-4 learning rates and 3-step
-    returns; `algo=droq env=hopper` its learning rates and d = 5), or None. `choices`: Hydra's runtime choices
+    """The note for an env preset tuned for its own algorithm (algo=tqc, or the one its defaults list picks:
+    the walkers' tqc_plus) run under another algo preset: the env preset's settings that the run keeps and that
+    differ from the chosen algo preset's own (env presets win over algo presets: `algo=sac env=ant` keeps ant's
+    LayerNorm critics, 6e-4 learning rates and 3-step returns; `algo=droq env=hopper` its learning rates and
+    d = 5; `algo=droq env=bipedal_walker` its 3-step returns), or None. `choices`: Hydra's runtime choices
     (`env`, `algo`: the config group options picked)."""
     from omegaconf import OmegaConf
 
     env_choice, algo_choice = choices.get("env"), choices.get("algo")
     configs = Path(__file__).resolve().parents[1] / "configs"
     env_file, algo_file = configs / "env" / f"{env_choice}.yaml", configs / "algo" / f"{algo_choice}.yaml"
-    if algo_choice in (None, "tqc") or not env_file.is_file() or not algo_file.is_file():
+    if not env_file.is_file() or not algo_file.is_file():
         return None
     preset = OmegaConf.to_container(OmegaConf.load(env_file), resolve=False)
+    tuned_for = next((str(d["override /algo"]) for d in preset.get("defaults") or []
+                      if isinstance(d, dict) and "override /algo" in d), "tqc")
+    if algo_choice in (None, tuned_for):
+        return None
     own = OmegaConf.to_container(OmegaConf.load(algo_file), resolve=False)
     if "@package _global_" in algo_file.read_text().split("\n", 1)[0]:  # droq, tqc_plus: algo.* and top-level keys
         own_algo, own_top = own.get("algo") or {}, {k: v for k, v in own.items() if k not in ("algo", "defaults")}
@@ -704,7 +709,7 @@ def preset_note(choices: Any, cfg: dict) -> str | None:
             kept.append((k, v, mine))
     if not kept:
         return None
-    return (f"note: env={env_choice}'s preset is tuned for algo=tqc, and this algo={algo_choice} run keeps its "
+    return (f"note: env={env_choice}'s preset is tuned for algo={tuned_for}, and this algo={algo_choice} run keeps its "
             + ", ".join(f"{k}={v} ({algo_choice}: {d})" for k, v, d in kept)
             + f"; override them for algo={algo_choice}'s own")
 

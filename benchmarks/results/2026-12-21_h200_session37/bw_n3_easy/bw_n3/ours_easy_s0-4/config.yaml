@@ -1,0 +1,70 @@
+seed: 0
+run_dir: /root/out/bw_n3/ours_easy_s0-4
+resume: null
+eval_every: 10000000
+eval_envs: 4
+eval_device: null
+eval_shards: auto
+checkpoint_every: 10000000
+checkpoint_buffer: false
+keep_checkpoints: null
+resume_refill_steps: null
+progress: false
+compilation_cache: ~/.cache/tqc_jax/xla
+total_env_steps: 1000000
+num_envs: 1
+unroll_length: 1
+updates_per_step: 1.0
+batch_size: 256
+buffer_capacity: 200000
+warmup_steps: 2000
+learning_starts: null
+normalize_obs: false
+reward_scale: 1.0
+scan_unroll: 4
+n_step: 3
+split_iteration: false
+utd: 4.0
+train_freq: 1
+batch_size_start: 32
+batch_growth_updates: 20000
+batch_size_steps: 4
+max_episodes: 400
+solved_return: 300
+num_seeds: 5
+lane_hparams: null
+pin_thread: auto
+host_scan_steps: 100
+algo:
+  name: tqc
+  n_critics: 5
+  n_quantiles: 25
+  n_dropped_per_critic: 2
+  critic_hidden:
+  - 512
+  - 512
+  - 512
+  actor_hidden:
+  - 256
+  - 256
+  critic_layer_norm: false
+  critic_dropout: 0.0
+  d2rl: false
+  gamma: 0.99
+  tau: 0.005
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  alpha_lr: 0.0003
+  init_alpha: 1.0
+  autotune_alpha: true
+  target_entropy: null
+  huber_kappa: 1.0
+  truncate_actor: false
+  compute_dtype: float32
+  policy_delay: 1
+env:
+  name: bipedal_walker
+  vectorization: async
+  episode_length: null
+  fall_reward: null
+  action_repeat: 1

@@ -1,0 +1,70 @@
+seed: 0
+run_dir: /tmp/hc_v5
+resume: null
+eval_every: 50000
+eval_envs: 10
+eval_device: null
+eval_shards: auto
+checkpoint_every: 250000
+checkpoint_buffer: true
+keep_checkpoints: null
+resume_refill_steps: null
+progress: false
+compilation_cache: ~/.cache/tqc_jax/xla
+total_env_steps: 1000000
+num_envs: 32
+unroll_length: 1
+updates_per_step: 1.0
+batch_size: 256
+buffer_capacity: 1000000
+warmup_steps: 10000
+learning_starts: 10000
+normalize_obs: false
+reward_scale: 1.0
+scan_unroll: 4
+n_step: 1
+split_iteration: false
+utd: 1.0
+train_freq: 1
+batch_size_start: null
+batch_growth_updates: 0
+batch_size_steps: 4
+max_episodes: null
+solved_return: null
+num_seeds: 3
+lane_hparams: null
+pin_thread: auto
+host_scan_steps: auto
+algo:
+  name: tqc
+  n_critics: 5
+  n_quantiles: 25
+  n_dropped_per_critic: 0
+  critic_hidden:
+  - 512
+  - 512
+  - 512
+  actor_hidden:
+  - 256
+  - 256
+  critic_layer_norm: false
+  critic_dropout: 0.0
+  d2rl: false
+  gamma: 0.99
+  tau: 0.005
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  alpha_lr: 0.0003
+  init_alpha: 1.0
+  autotune_alpha: true
+  target_entropy: null
+  huber_kappa: 1.0
+  truncate_actor: false
+  compute_dtype: float32
+  policy_delay: 1
+env:
+  name: halfcheetah_v5
+  vectorization: sync
+  episode_length: null
+  fall_reward: null
+  action_repeat: 1
