@@ -161,6 +161,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
             proc.wait()
     wall = min(time.perf_counter() - t, budget)  # the checkpoint written after the limit is not counted
     rows = list(csv.DictReader((run_dir / "episodes.csv").open())) if (run_dir / "episodes.csv").exists() else []
+    n_step = resolved_n_step(run_dir)
     results = []
     for i, seed in enumerate(seeds):
         mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
@@ -168,8 +169,18 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
         setting = settings[i // (len(seeds) // len(settings))] if settings else None
         results.append(dict(impl=f"tqc_jax {algo_name}", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
                             setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:]),
-                            extra=[x for x in extra if not x.startswith("lane_hparams=")]))  # `setting` has those
+                            extra=[x for x in extra if not x.startswith("lane_hparams=")],  # `setting` has those
+                            **({"n_step": n_step} if n_step is not None else {})))
     return results
+
+
+def resolved_n_step(run_dir: Path) -> int | None:
+    """The run's n_step as its config.yaml resolved it (the walker presets' default changed from 1 to 3 in
+    session 37, so an --extra without it no longer says which), or None where the run wrote no config."""
+    import yaml
+
+    path = run_dir / "config.yaml"
+    return int(yaml.safe_load(path.read_text()).get("n_step", 1)) if path.exists() else None
 
 
 def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None:
@@ -220,9 +231,14 @@ def recipe(result: dict) -> str:
     Results from before `extra` was recorded: the command's words, less run_ours's own (so an --extra of one of
     those keys, max_episodes=200 say, was not told apart there)."""
     if "extra" in result:  # less algo=..., which `impl` names (so archived results of the recipe match)
-        return " ".join(x for x in result["extra"] if not x.startswith("algo="))
-    words = result.get("cmd", "").split()
-    return " ".join(w for w in words[1:] if not w.startswith(_RUN_WORDS))
+        words = [x for x in result["extra"] if not x.startswith("algo=")]
+    else:
+        words = [w for w in result.get("cmd", "").split()[1:] if not w.startswith(_RUN_WORDS)]
+    # the preset's n_step where no override set it (results from before `n_step` was recorded had 1, the preset's
+    # then): a run of the 3-step preset is not grouped with one-step runs of the same --extra
+    if not any(w.startswith("n_step=") for w in words) and result.get("n_step", 1) != 1:
+        words.append(f"n_step={result['n_step']}")
+    return " ".join(words)
 
 
 def censored_median(runs: list[dict]) -> str:

@@ -133,3 +133,10 @@ def test_the_summary_keeps_apart_envs_counts_overrides_and_tasks_and_refuses_a_s
     assert bw.recipe(dict(one[0], extra=["algo=droq"])) == bw.recipe(dict(one[0], cmd=one[0]["cmd"] + " algo=droq"))
     text = bw.report(one + short)
     assert "- tqc_jax tqc_plus, 1 env [max_episodes=200], easy: 3/3 seeds reached 300; episodes median 60" in text
+    # the n_step the run resolved (the preset's 3 since session 37): its own group unless --extra already said it
+    three = [dict(easy(s, 70), extra=[], n_step=3) for s in range(3)]
+    assert bw.recipe(three[0]) == "n_step=3" == bw.recipe(dict(one[0], extra=["n_step=3"], n_step=3))
+    assert bw.recipe(dict(one[0], extra=["n_step=1"], n_step=1)) == "n_step=1" and bw.recipe(dict(one[0], n_step=1)) == ""
+    text = bw.report(one + three)
+    assert "- tqc_jax tqc_plus, 1 env [n_step=3], easy: 3/3 seeds reached 300; episodes median 70" in text
+    assert "- tqc_jax tqc_plus, 1 env, easy: 3/3 seeds reached 300; episodes median 50" in text
