@@ -1683,15 +1683,19 @@ def _run_outputs(run_dir):
     ("batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3", "utd=1.5"),
     ("n_step=3", "max_episodes=30", "normalize_obs=true"),
     ("num_seeds=2", "lane_hparams={gamma:[0.99,0.9]}", "utd=0.5"),
-], ids=["plain", "tqc_plus_schedule", "n_step_stop_rule", "lanes"])
+    ("env.action_repeat=2", "num_seeds=2", "n_step=3"),
+], ids=["plain", "tqc_plus_schedule", "n_step_stop_rule", "lanes", "action_repeat_lanes_n_step"])
 def test_scan_mode_runs_the_same_steps_as_step_by_step(tmp_path, extra):
     """host_scan_steps=7 (7 vector steps per call, each env step called back from inside the program) against
     one call per vector step, same seed: the same episodes, counters and metrics rows, the same final policy.
-    Chunks end early wherever step by step writes a row, checkpoints, stops or changes batch size."""
+    Chunks end early wherever step by step writes a row, checkpoints, stops or changes batch size. Also with
+    actions held for 2 simulator steps in 2 lanes of 2 envs each, with 3-step returns."""
     base = ("total_env_steps=300", "warmup_steps=40", "learning_starts=40", "eval_every=100", "checkpoint_every=150")
     step_by_step = _run_outputs(run(_cfg(tmp_path, "steps", *base, *extra)))
     scanned = _run_outputs(run(_cfg(tmp_path, "scan", *base, *extra, "host_scan_steps=7")))
     assert scanned[0] == step_by_step[0] and len(scanned[0]) > 20
+    if "env.action_repeat=2" in extra:  # TqcScripted's 3-step terminations and 5-step limits, in agent steps
+        assert {length for *_, length in scanned[0]} == {"2", "3"}
     assert len(scanned[1]) == len(step_by_step[1]) >= 2
     for a, b in zip(step_by_step[1], scanned[1]):
         assert [a[k] for k in ("env_steps", "updates", "episodes", "batch_size")] == \
