@@ -132,12 +132,16 @@ def lane_overrides(settings: list[dict[str, float]], seeds_per_setting: int) -> 
 
 
 def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, extra: list[str],
-             settings: list[dict[str, float]] | None = None) -> list[dict]:
+             settings: list[dict[str, float]] | None = None, resume: bool = False) -> list[dict]:
     """One process: one seed, or several consecutive seeds as vmapped lanes (`num_seeds`); a result per seed.
-    With `settings` (K of them), the lanes are K blocks of len(seeds) // K, block i with setting i."""
+    With `settings` (K of them), the lanes are K blocks of len(seeds) // K, block i with setting i.
+    `resume`: continue the run that an earlier call of the same seeds left in `out` (stopped by its wall-clock
+    limit with a checkpoint; `resume=` keeps its settings, so `extra` and `settings` are the earlier part's); the
+    results count the whole run, its wall-clock summed over the parts."""
     if len(seeds) > 1 and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise SystemExit(f"--lanes needs consecutive seeds (lane s is seed first + s); got {seeds}")
     run_dir = out / (f"ours_{task}_s{seeds[0]}" + (f"-{seeds[-1]}" if len(seeds) > 1 else ""))
+    before = earlier_parts(out, task, seeds, run_dir) if resume else None
     env = "bipedal_walker" if task == "easy" else "bipedal_walker_hardcore"
     stop = ["solved_return=300", "max_episodes=400"] if task == "easy" else ["max_episodes=1000"]
     cmd = [sys.executable, "-m", "tqc_jax.run", f"env={env}", "algo=tqc_plus", f"seed={seeds[0]}",
@@ -146,6 +150,8 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     if envs * len(seeds) > 1:
         cmd.append("env.vectorization=async")
     algo_name = [a.split("=", 1)[1] for a in cmd if a.startswith("algo=")][-1]  # an --extra algo=... wins (Hydra)
+    if before:
+        cmd = [sys.executable, "-m", "tqc_jax.run", f"resume={run_dir}", "progress=false"]
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT)
     try:
@@ -167,11 +173,33 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
         mine = [r for r in rows if len(seeds) == 1 or int(r["seed"]) == seed]
         mine = own_stop(mine, task)  # lanes train on until every lane stops: count each as its own run would
         setting = settings[i // (len(seeds) // len(settings))] if settings else None
-        results.append(dict(impl=f"tqc_jax {algo_name}", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
-                            setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:]),
-                            extra=[x for x in extra if not x.startswith("lane_hparams=")],  # `setting` has those
-                            **({"n_step": n_step} if n_step is not None else {})))
+        result = dict(impl=f"tqc_jax {algo_name}", task=task, seed=seed, num_envs=envs, lanes=len(seeds),
+                      setting=setting, status=status, wall_s=wall, **episode_stats(mine), cmd=" ".join(cmd[1:]),
+                      extra=[x for x in extra if not x.startswith("lane_hparams=")],  # `setting` has those
+                      **({"n_step": n_step} if n_step is not None else {}))
+        if before:  # the recipe is the first part's; the wall-clock of every part counts
+            first = before[seed]
+            result.update({k: first[k] for k in ("impl", "num_envs", "lanes", "setting", "cmd", "extra") if k in first},
+                          wall_s=first["wall_s"] + wall, parts=first.get("parts", 1) + 1)
+        results.append(result)
     return results
+
+
+def earlier_parts(out: Path, task: str, seeds: list[int], run_dir: Path) -> dict[int, dict]:
+    """For --resume: each seed's result from the earlier call (ours_{task}_s{seed}.json in `out`), after checking
+    that the run left a checkpoint to resume and kept its buffer (without it the resume refills the buffer with
+    fresh steps first, which is not how the run would have gone on)."""
+    import yaml
+
+    found = {s: out / f"ours_{task}_s{s}.json" for s in seeds}
+    missing = [str(p) for p in found.values() if not p.exists()]
+    if missing or not (run_dir / "checkpoints").is_dir():
+        raise SystemExit(f"--resume: no earlier part of {task} seeds {seeds} in {out} (missing: "
+                         f"{', '.join(missing) or run_dir / 'checkpoints'}); run it without --resume first")
+    if not yaml.safe_load((run_dir / "config.yaml").read_text()).get("checkpoint_buffer", True):
+        raise SystemExit(f"--resume: {run_dir} ran with checkpoint_buffer=false, so its checkpoint has no buffer "
+                         "and a resume would not go on as the run would have; run it with checkpoint_buffer=true")
+    return {s: json.loads(p.read_text()) for s, p in found.items()}
 
 
 def resolved_n_step(run_dir: Path) -> int | None:
@@ -325,6 +353,9 @@ def main(argv: list[str]) -> None:
                         "i-th value of each); each setting gets len(--seeds) lanes with seeds of their own")
     p.add_argument("--device", default="auto", help="sb3: torch device (auto: cuda where available)")
     p.add_argument("--extra", default="", help="more key=value overrides for our runs, separated by ;")
+    p.add_argument("--resume", action="store_true",
+                   help="ours: continue the runs an earlier call of the same seeds left in --out (cut by its "
+                        "--budget-s; needs checkpoint_buffer=true), for --budget-s more; results count the whole run")
     a = p.parse_args(argv)
     a.out = a.out or (a.dirs[0] if a.what == "report" and a.dirs else Path("."))
     a.out.mkdir(parents=True, exist_ok=True)
@@ -345,8 +376,12 @@ def main(argv: list[str]) -> None:
             seeds = list(range(seeds[0], seeds[0] + per * len(settings)))
             extra.append(lane_overrides(settings, per))
 
+        if a.resume and (extra or settings):
+            raise SystemExit("--resume continues the earlier part's runs with their own settings: drop --extra and "
+                             "--settings")
+
         def group(group_seeds: list[int]) -> list[dict]:
-            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings)
+            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings, resume=a.resume)
             for r in rs:
                 r["concurrent_runs"] = len(seeds) if a.parallel else 1
                 (a.out / f"ours_{a.what}_s{r['seed']}.json").write_text(json.dumps(r, indent=1))

@@ -140,3 +140,70 @@ def test_the_summary_keeps_apart_envs_counts_overrides_and_tasks_and_refuses_a_s
     text = bw.report(one + three)
     assert "- tqc_jax tqc_plus, 1 env [n_step=3], easy: 3/3 seeds reached 300; episodes median 70" in text
     assert "- tqc_jax tqc_plus, 1 env, easy: 3/3 seeds reached 300; episodes median 50" in text
+
+
+def test_resume_continues_the_earlier_parts_run_and_counts_the_whole_of_it(tmp_path, monkeypatch):
+    """--resume: the child is `tqc_jax.run resume=RUN_DIR` (the run's own settings), and each seed's result counts
+    every episode of the run with the parts' wall-clock summed and the first part's recipe; it refuses without an
+    earlier part or without the buffer in the checkpoint. The child here is a stand-in that appends episodes."""
+    import csv
+    import json
+
+    import pytest
+
+    launched = []
+
+    class Child:  # what the real child leaves behind: episodes.csv grows, the run's config.yaml
+        def __init__(self, cmd, cwd=None):
+            launched.append(cmd)
+            run_dir = Path(next(a.split("=", 1)[1] for a in cmd if a.startswith(("run_dir=", "resume="))))
+            (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+            (run_dir / "config.yaml").write_text(f"n_step: 3\ncheckpoint_buffer: {Child.keep_buffer}\n")
+            path, new = run_dir / "episodes.csv", not (run_dir / "episodes.csv").exists()
+            with path.open("a", newline="") as f:
+                w = csv.DictWriter(f, ["seed", "episode", "env_steps", "return", "length", "wall_s"])
+                if new:
+                    w.writeheader()
+                start = 0 if new else sum(1 for _ in csv.DictReader(path.open())) // 2
+                for k in range(start, start + 12):
+                    for seed in (0, 1):
+                        w.writerow(dict(seed=seed, episode=k + 1, env_steps=100 * (k + 1), length=100, wall_s=k,
+                                        **{"return": 310.0 if seed == 1 and k >= 14 else -100.0}))
+
+        def wait(self, timeout=None):  # the part takes Child.took seconds of a fake clock, cut at the limit
+            if timeout is not None and Child.took > timeout:
+                clock[0] += timeout
+                raise bw.subprocess.TimeoutExpired("child", timeout)
+            clock[0] += Child.took if timeout is not None else 0
+            return 0
+
+        def send_signal(self, sig):  # the limit's SIGINT: the run checkpoints and ends
+            assert sig == bw.signal.SIGINT
+
+    clock = [1000.0]
+    Child.keep_buffer, Child.took = True, 70.0
+    monkeypatch.setattr(bw.subprocess, "Popen", Child)
+    monkeypatch.setattr(bw, "time", type("FakeTime", (), {"perf_counter": staticmethod(lambda: clock[0])}))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match=r"--resume: no earlier part of easy seeds \[0, 1\]"):
+        bw.main(["easy", "--seeds", "0,1", "--lanes", "--resume", "--out", str(out)])
+    with pytest.raises(SystemExit, match="--resume continues the earlier part's runs with their own settings"):
+        bw.main(["easy", "--seeds", "0,1", "--lanes", "--resume", "--extra", "utd=8", "--out", str(out)])
+    bw.main(["easy", "--seeds", "0,1", "--lanes", "--budget-s", "50", "--extra", "utd=8", "--out", str(out)])
+    first = {s: json.loads((out / f"ours_easy_s{s}.json").read_text()) for s in (0, 1)}
+    assert first[0]["episodes"] == 12 and first[1]["episodes_to_300"] is None
+    assert first[0]["wall_s"] == 50 and first[0]["status"] == "wall-clock limit 50s"
+    Child.took = 25.0
+    bw.main(["easy", "--seeds", "0,1", "--lanes", "--budget-s", "40", "--resume", "--out", str(out)])
+    assert launched[-1][1:] == ["-m", "tqc_jax.run", f"resume={out / 'ours_easy_s0-1'}", "progress=false"]
+    for s in (0, 1):
+        r = json.loads((out / f"ours_easy_s{s}.json").read_text())
+        assert r["parts"] == 2 and r["cmd"] == first[s]["cmd"] and r["extra"] == ["utd=8"] and r["n_step"] == 3
+        assert r["wall_s"] == 50 + 25 and r["status"] == "finished"
+    r0, r1 = (json.loads((out / f"ours_easy_s{s}.json").read_text()) for s in (0, 1))
+    assert r0["episodes"] == 24 and r0["episodes_to_300"] is None
+    assert r1["episodes_to_300"] == 24 and r1["episodes"] == 24  # 310 from episode 15: the last-10 mean at 24
+    Child.keep_buffer = False
+    (out / "ours_easy_s0-1" / "config.yaml").write_text("checkpoint_buffer: false\n")
+    with pytest.raises(SystemExit, match="ran with checkpoint_buffer=false, so its checkpoint has no buffer"):
+        bw.main(["easy", "--seeds", "0,1", "--lanes", "--resume", "--out", str(out)])
