@@ -12,7 +12,9 @@ hyper-parameters for the env (hyperparams/tqc.yml), and the Hardcore's best 100-
 
 Each run is a child process with a wall-clock limit; results come from its per-episode CSV
 (episodes.csv for ours, a Monitor CSV for sb3), which survive the limit. Episodes count every
-training episode from the first, random warm-up ones included.
+training episode from the first, random warm-up ones included. Ours use the walker presets' 3-step
+returns since session 37 (`--extra n_step=1` for the one-step target that RL Zoo's sb3-contrib TQC has).
+`--resume` continues runs an earlier call left in --out (cut by its --budget-s) for --budget-s more.
 """
 
 from __future__ import annotations
@@ -140,7 +142,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     results count the whole run, its wall-clock summed over the parts."""
     if len(seeds) > 1 and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise SystemExit(f"--lanes needs consecutive seeds (lane s is seed first + s); got {seeds}")
-    run_dir = out / (f"ours_{task}_s{seeds[0]}" + (f"-{seeds[-1]}" if len(seeds) > 1 else ""))
+    run_dir = run_dir_of(out, task, seeds)
     before = earlier_parts(out, task, seeds, run_dir) if resume else None
     env = "bipedal_walker" if task == "easy" else "bipedal_walker_hardcore"
     stop = ["solved_return=300", "max_episodes=400"] if task == "easy" else ["max_episodes=1000"]
@@ -156,7 +158,7 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     proc = subprocess.Popen(cmd, cwd=ROOT)
     try:
         proc.wait(timeout=budget)
-        status = "finished"
+        status = "finished" if proc.returncode == 0 else f"failed (exit code {proc.returncode})"
     except subprocess.TimeoutExpired:  # SIGINT: the run stops between steps with a checkpoint
         status = f"wall-clock limit {budget:.0f}s"
         proc.send_signal(signal.SIGINT)
@@ -185,6 +187,11 @@ def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, e
     return results
 
 
+def run_dir_of(out: Path, task: str, seeds: list[int]) -> Path:
+    """The run directory of one process: ours_{task}_s{first seed}[-{last seed}] (lanes) in `out`."""
+    return out / (f"ours_{task}_s{seeds[0]}" + (f"-{seeds[-1]}" if len(seeds) > 1 else ""))
+
+
 def earlier_parts(out: Path, task: str, seeds: list[int], run_dir: Path) -> dict[int, dict]:
     """For --resume: each seed's result from the earlier call (ours_{task}_s{seed}.json in `out`), after checking
     that the run left a checkpoint to resume and kept its buffer (without it the resume refills the buffer with
@@ -194,12 +201,22 @@ def earlier_parts(out: Path, task: str, seeds: list[int], run_dir: Path) -> dict
     found = {s: out / f"ours_{task}_s{s}.json" for s in seeds}
     missing = [str(p) for p in found.values() if not p.exists()]
     if missing or not (run_dir / "checkpoints").is_dir():
+        runs = ", ".join(sorted(d.name for d in out.glob(f"ours_{task}_s*") if d.is_dir())) or "none"
         raise SystemExit(f"--resume: no earlier part of {task} seeds {seeds} in {out} (missing: "
-                         f"{', '.join(missing) or run_dir / 'checkpoints'}); run it without --resume first")
+                         f"{', '.join(missing) or run_dir / 'checkpoints'}; the runs there: {runs}, named by their "
+                         "first and last seed, a --settings run's seeds expanded); run it without --resume first")
+    before = {s: json.loads(p.read_text()) for s, p in found.items()}
+    other = [s for s, r in before.items() if f"run_dir={run_dir}" not in r.get("cmd", "").split()]
+    if other:
+        raise SystemExit(f"--resume: the results of seeds {other} in {out} are of another run than {run_dir} "
+                         "(another lanes/parallel grouping of the seeds); resume with the grouping they ran with")
+    if all(r.get("status") == "finished" for r in before.values()):
+        raise SystemExit(f"--resume: {run_dir} already finished (its stop rule, not the wall-clock limit, ended "
+                         "it): nothing to continue")
     if not yaml.safe_load((run_dir / "config.yaml").read_text()).get("checkpoint_buffer", True):
         raise SystemExit(f"--resume: {run_dir} ran with checkpoint_buffer=false, so its checkpoint has no buffer "
                          "and a resume would not go on as the run would have; run it with checkpoint_buffer=true")
-    return {s: json.loads(p.read_text()) for s, p in found.items()}
+    return before
 
 
 def resolved_n_step(run_dir: Path) -> int | None:
@@ -262,11 +279,14 @@ def recipe(result: dict) -> str:
         words = [x for x in result["extra"] if not x.startswith("algo=")]
     else:
         words = [w for w in result.get("cmd", "").split()[1:] if not w.startswith(_RUN_WORDS)]
-    # the preset's n_step where no override set it (results from before `n_step` was recorded had 1, the preset's
-    # then): a run of the 3-step preset is not grouped with one-step runs of the same --extra
-    if not any(w.startswith("n_step=") for w in words) and result.get("n_step", 1) != 1:
-        words.append(f"n_step={result['n_step']}")
-    return " ".join(words)
+    # n_step as the run had it: an override's, else the recorded resolved value (results from before it was
+    # recorded had 1, the presets' then), named only where it is not 1; so a run of the 3-step preset is not grouped
+    # with one-step runs of the same --extra, and an explicit n_step=1 run is grouped with those. Words sorted: the
+    # same overrides in another order are the same recipe
+    given = [w.split("=", 1)[1] for w in words if w.startswith("n_step=")]
+    n_step = int(given[-1]) if given else int(result.get("n_step", 1))
+    words = [w for w in words if not w.startswith("n_step=")] + ([f"n_step={n_step}"] if n_step != 1 else [])
+    return " ".join(sorted(words))
 
 
 def censored_median(runs: list[dict]) -> str:
@@ -379,6 +399,9 @@ def main(argv: list[str]) -> None:
         if a.resume and (extra or settings):
             raise SystemExit("--resume continues the earlier part's runs with their own settings: drop --extra and "
                              "--settings")
+        if a.resume:  # every group checked before any starts (with --parallel, a refusal in one thread comes late)
+            for g in [seeds] if a.lanes else [[s] for s in seeds]:
+                earlier_parts(a.out, a.what, g, run_dir_of(a.out, a.what, g))
 
         def group(group_seeds: list[int]) -> list[dict]:
             rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings, resume=a.resume)

@@ -136,7 +136,10 @@ def test_the_summary_keeps_apart_envs_counts_overrides_and_tasks_and_refuses_a_s
     # the n_step the run resolved (the preset's 3 since session 37): its own group unless --extra already said it
     three = [dict(easy(s, 70), extra=[], n_step=3) for s in range(3)]
     assert bw.recipe(three[0]) == "n_step=3" == bw.recipe(dict(one[0], extra=["n_step=3"], n_step=3))
-    assert bw.recipe(dict(one[0], extra=["n_step=1"], n_step=1)) == "n_step=1" and bw.recipe(dict(one[0], n_step=1)) == ""
+    # an explicit one-step run is the recipe of archived results (no n_step recorded: the presets' 1 then)
+    assert bw.recipe(dict(one[0], extra=["n_step=1"], n_step=1)) == "" == bw.recipe(dict(one[0], extra=[]))
+    # the same overrides in another order, the resolved n_step appended or given: one recipe
+    assert bw.recipe(dict(one[0], extra=["utd=8"], n_step=3)) == bw.recipe(dict(one[0], extra=["n_step=3", "utd=8"]))
     text = bw.report(one + three)
     assert "- tqc_jax tqc_plus, 1 env [n_step=3], easy: 3/3 seeds reached 300; episodes median 70" in text
     assert "- tqc_jax tqc_plus, 1 env, easy: 3/3 seeds reached 300; episodes median 50" in text
@@ -154,6 +157,8 @@ def test_resume_continues_the_earlier_parts_run_and_counts_the_whole_of_it(tmp_p
     launched = []
 
     class Child:  # what the real child leaves behind: episodes.csv grows, the run's config.yaml
+        returncode = 0
+
         def __init__(self, cmd, cwd=None):
             launched.append(cmd)
             run_dir = Path(next(a.split("=", 1)[1] for a in cmd if a.startswith(("run_dir=", "resume="))))
@@ -203,7 +208,25 @@ def test_resume_continues_the_earlier_parts_run_and_counts_the_whole_of_it(tmp_p
     r0, r1 = (json.loads((out / f"ours_easy_s{s}.json").read_text()) for s in (0, 1))
     assert r0["episodes"] == 24 and r0["episodes_to_300"] is None
     assert r1["episodes_to_300"] == 24 and r1["episodes"] == 24  # 310 from episode 15: the last-10 mean at 24
-    Child.keep_buffer = False
+    # a run that finished by its stop rule is not resumed; a part whose child fails says so (not "finished")
+    n = len(launched)
+    with pytest.raises(SystemExit, match="already finished .*nothing to continue"):
+        bw.main(["easy", "--seeds", "0,1", "--lanes", "--resume", "--out", str(out)])
+    for s in (0, 1):  # as if part 2 had been cut by its limit too
+        path = out / f"ours_easy_s{s}.json"
+        path.write_text(json.dumps(dict(json.loads(path.read_text()), status="wall-clock limit 40s")))
+    Child.returncode = 1
+    bw.main(["easy", "--seeds", "0,1", "--lanes", "--budget-s", "40", "--resume", "--out", str(out)])
+    assert json.loads((out / "ours_easy_s0.json").read_text())["status"] == "failed (exit code 1)"
+    assert len(launched) == n + 1
+    # another grouping of the same seeds (one process per seed) is another run: refused before any child starts
+    with pytest.raises(SystemExit, match=r"no earlier part of easy seeds \[0\] .*the runs there: ours_easy_s0-1"):
+        bw.main(["easy", "--seeds", "0,1", "--parallel", "--resume", "--out", str(out)])
+    (out / "ours_easy_s0").mkdir()
+    (out / "ours_easy_s0" / "checkpoints").mkdir()
+    with pytest.raises(SystemExit, match=r"the results of seeds \[0\] .* are of another run than"):
+        bw.main(["easy", "--seeds", "0", "--resume", "--out", str(out)])
+    assert len(launched) == n + 1
     (out / "ours_easy_s0-1" / "config.yaml").write_text("checkpoint_buffer: false\n")
     with pytest.raises(SystemExit, match="ran with checkpoint_buffer=false, so its checkpoint has no buffer"):
         bw.main(["easy", "--seeds", "0,1", "--lanes", "--resume", "--out", str(out)])

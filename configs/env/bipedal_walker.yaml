@@ -17,8 +17,9 @@ buffer_capacity: 1000000
 eval_every: 20000
 eval_envs: 4
 checkpoint_every: 20000
-# 3-step returns: with the paper's networks on the GPU (5 seeds each, BENCHMARKS.md session 37) the easy walker's
-# first episode >= 300 came at episodes 46-65 (median 53), against 66-105 (median 100) with n_step 1 (a run of
-# 2026-12-13 on the older tree 1fb2885), and 2 of 5 seeds held a last-10 mean of 300 (episodes 92, 123) where
-# none of those had; the CPU probes' small critics agreed (sessions 17-18). n_step=1 gives the one-step target back
+# 3-step returns: with the paper's networks on the GPU (5 seeds, BENCHMARKS.md session 37) the easy walker's first
+# episode >= 300 came at episodes 46-65 (median 53; 15-24k env steps), against 66-105 (median 100; 19-29k) with
+# n_step 1 (a run of 2026-12-13 on the older tree 1fb2885); by that run's budget (48k env steps) neither had solved,
+# and the best last-10 means' median was 248 against 197. The CPU probes' small critics agreed (sessions 17-18).
+# Measured on the easy walker only; Hardcore shares the one set. n_step=1 gives the one-step target back
 n_step: 3
