@@ -16,14 +16,28 @@
 # episodes each, one process per lane): are the paper networks' falls after walking their policy's or their noise's
 # (session 20 asked this of small critics on the CPU)?
 # Results come back as bw.tgz (episodes.csv per process, the report tables). LIMIT = the seconds the call may take.
+# PART (with EASY_ONLY=1, without REPLAY): PART=1 keeps the easy run in /tmp/bw_n3 with its buffer checkpointed at
+# the limit, and PART=2 on the SAME warm machine continues it (`bipedal_walker.py --resume`) for another call, so
+# the seeds that had not solved get their episodes to 300 (session 37: 3 of 5 had not by 121-140 episodes).
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 L=${LIMIT:-590}
 RS=$([ -n "$REPLAY" ] && echo ${RS:-100} || echo 0)
 BB=$((L - SECONDS - 45 - RS)); echo "budget $BB s, replay $RS s"
-X0="buffer_capacity=200000;checkpoint_buffer=false;n_step=3"
+if [ -n "$PART" ] && { [ -z "$EASY_ONLY" ] || [ -n "$REPLAY" ]; }; then echo "PART needs EASY_ONLY=1 and no REPLAY"; exit 2; fi
+KB=$([ -n "$PART" ] && echo true || echo false)  # the buffer in the limit's checkpoint, for PART=2
+X0="buffer_capacity=200000;checkpoint_buffer=$KB;n_step=3"
 X="$X0;host_scan_steps=${K:-100}$([ -n "$REPLAY" ] && echo ';checkpoint_every=4000')"; XH="$X0;host_scan_steps=${HK:-0}"
-python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
+if [ "${PART:-1}" = 2 ]; then
+  python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --resume --budget-s $BB --out /tmp/bw_n3 \
+    > $OUT/logs/bw_n3_part2.log 2>&1
+elif [ -n "$PART" ]; then
+  rm -rf /tmp/bw_n3
+  python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
+    --out /tmp/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1
+fi
+[ -n "$PART" ] && tar -C /tmp --exclude=checkpoints -cf - bw_n3 | tar -C $OUT -xf -   # the results, no checkpoints
+[ -z "$PART" ] && python benchmarks/bipedal_walker.py easy --seeds 0,1,2,3,4 --lanes --budget-s $BB \
   --out $OUT/bw_n3 --extra "$X" > $OUT/logs/bw_n3.log 2>&1 &
 HARD=$([ -z "$EASY_ONLY" ] && echo hardcore); HARD1=$([ -n "$HARD" ] && [ -n "$HC1" ] && echo hardcore1)
 [ -n "$HARD" ] && python benchmarks/bipedal_walker.py hardcore --seeds 0,1 --lanes --envs 16 --budget-s $BB \
@@ -41,5 +55,5 @@ fi
 echo "== bw_n3"; python benchmarks/bipedal_walker.py report $OUT/bw_n3 2>&1 | tail -12
 [ -n "$HARD" ] && { echo "== hardcore"; python benchmarks/bipedal_walker.py report $OUT/hardcore \
   ${HARD1:+$OUT/hardcore1} 2>&1 | tail -16; }
-pack bw.tgz logs bw_n3 $HARD $HARD1
+pack bw${PART:+_part$PART}.tgz logs bw_n3 $HARD $HARD1
 echo "end $SECONDS"
