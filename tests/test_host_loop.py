@@ -1682,14 +1682,13 @@ def _run_outputs(run_dir):
     (),
     ("batch_size=32", "batch_size_start=8", "batch_growth_updates=100", "batch_size_steps=3", "utd=1.5"),
     ("n_step=3", "max_episodes=30", "normalize_obs=true"),
-    ("num_seeds=2", "lane_hparams={gamma:[0.99,0.9]}", "utd=0.5"),
-    ("env.action_repeat=2", "num_seeds=2", "n_step=3"),
-], ids=["plain", "tqc_plus_schedule", "n_step_stop_rule", "lanes", "action_repeat_lanes_n_step"])
+    ("num_seeds=2", "lane_hparams={gamma:[0.99,0.9]}", "utd=0.5", "env.action_repeat=2", "n_step=3"),
+], ids=["plain", "tqc_plus_schedule", "n_step_stop_rule", "lanes_action_repeat_n_step"])
 def test_scan_mode_runs_the_same_steps_as_step_by_step(tmp_path, extra):
     """host_scan_steps=7 (7 vector steps per call, each env step called back from inside the program) against
     one call per vector step, same seed: the same episodes, counters and metrics rows, the same final policy.
-    Chunks end early wherever step by step writes a row, checkpoints, stops or changes batch size. Also with
-    actions held for 2 simulator steps in 2 lanes of 2 envs each, with 3-step returns."""
+    Chunks end early wherever step by step writes a row, checkpoints, stops or changes batch size. The lanes case
+    also holds actions for 2 simulator steps (2 lanes of 2 envs each, each lane's own γ in its 3-step returns)."""
     base = ("total_env_steps=300", "warmup_steps=40", "learning_starts=40", "eval_every=100", "checkpoint_every=150")
     step_by_step = _run_outputs(run(_cfg(tmp_path, "steps", *base, *extra)))
     scanned = _run_outputs(run(_cfg(tmp_path, "scan", *base, *extra, "host_scan_steps=7")))
