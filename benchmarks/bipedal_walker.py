@@ -196,8 +196,6 @@ def earlier_parts(out: Path, task: str, seeds: list[int], run_dir: Path) -> dict
     """For --resume: each seed's result from the earlier call (ours_{task}_s{seed}.json in `out`), after checking
     that the run left a checkpoint to resume and kept its buffer (without it the resume refills the buffer with
     fresh steps first, which is not how the run would have gone on)."""
-    import yaml
-
     found = {s: out / f"ours_{task}_s{s}.json" for s in seeds}
     missing = [str(p) for p in found.values() if not p.exists()]
     if missing or not (run_dir / "checkpoints").is_dir():
@@ -213,19 +211,25 @@ def earlier_parts(out: Path, task: str, seeds: list[int], run_dir: Path) -> dict
     if all(r.get("status") == "finished" for r in before.values()):
         raise SystemExit(f"--resume: {run_dir} already finished (its stop rule, not the wall-clock limit, ended "
                          "it): nothing to continue")
-    if not yaml.safe_load((run_dir / "config.yaml").read_text()).get("checkpoint_buffer", True):
+    if not (run_config(run_dir) or {}).get("checkpoint_buffer", True):
         raise SystemExit(f"--resume: {run_dir} ran with checkpoint_buffer=false, so its checkpoint has no buffer "
                          "and a resume would not go on as the run would have; run it with checkpoint_buffer=true")
     return before
 
 
-def resolved_n_step(run_dir: Path) -> int | None:
-    """The run's n_step as its config.yaml resolved it (the walker presets' default changed from 1 to 3 in
-    session 37, so an --extra without it no longer says which), or None where the run wrote no config."""
+def run_config(run_dir: Path) -> dict | None:
+    """The run's resolved config (its config.yaml), or None where the run wrote none."""
     import yaml
 
     path = run_dir / "config.yaml"
-    return int(yaml.safe_load(path.read_text()).get("n_step", 1)) if path.exists() else None
+    return yaml.safe_load(path.read_text()) if path.exists() else None
+
+
+def resolved_n_step(run_dir: Path) -> int | None:
+    """The run's n_step as its config.yaml resolved it (the walker presets' default changed from 1 to 3 in
+    session 37, so an --extra without it no longer says which), or None where the run wrote no config."""
+    cfg = run_config(run_dir)
+    return None if cfg is None else int(cfg.get("n_step", 1))
 
 
 def child_sb3(seed: int, budget: float, out: Path, device: str = "auto") -> None:
