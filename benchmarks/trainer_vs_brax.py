@@ -94,6 +94,13 @@ PRESETS: dict[str, dict[str, Any]] = {
                          warmup_steps=16384, learning_starts=16384, n_step=3),
               algo=dict(n_critics=2, critic_hidden=(256, 256), actor_lr=6e-4, critic_lr=6e-4, alpha_lr=6e-4,
                         critic_layer_norm=True)),
+    # E with twice the envs at half the updates per vector step (the same 2048-batch updates per env step halved:
+    # replay ratio 32 instead of 128) and learning rates 1e-3 (session 38, H200, eval_device=cpu, five seeds:
+    # >= 6,800 trained by 60 s in 4 of 5, known by 60 s in 1 of 5; not yet against E in the same call)
+    "F": dict(train=dict(num_envs=1024, unroll_length=1, updates_per_step=16, batch_size=2048,
+                         warmup_steps=16384, learning_starts=16384, n_step=3),
+              algo=dict(n_critics=2, critic_hidden=(256, 256), actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3,
+                        critic_layer_norm=True)),
     # the paper's critics (N=5, 3x512) in the loop of A
     "D": dict(train=dict(num_envs=128, unroll_length=1, updates_per_step=64, batch_size=512,
                          warmup_steps=8192, learning_starts=8192),
@@ -101,6 +108,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 D_PER_CRITIC = {"ant": 2, "humanoid": 2, "hopper": 5, "walker2d": 2, "halfcheetah": 0}
 EVAL_ENVS = 128
+QUICK_EVAL_ENVS = 4  # --quick's
 
 
 def _versions() -> dict[str, str]:
@@ -244,7 +252,8 @@ def _preset_settings(preset: str) -> tuple[dict[str, Any], dict[str, Any]]:
 DEFAULT_RESET = "pool"
 
 
-def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: str | None = None) -> tuple:
+def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: str | None = None,
+               eval_shards: int | str = "auto") -> tuple:
     """(task, preset, backend, seed, train kwargs, algo kwargs, TrainConfig, env, trainer) of a run spec:
     the preset's trainer on the task's envs (128 eval envs), evaluation of Brax's fixed length; `eval_device`
     "cpu": evaluation on the host's CPU beside training (`tqc_jax.train.BackgroundEvaluator`, eval_device=cpu)."""
@@ -265,10 +274,10 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
         train_kw.update(num_envs=8, updates_per_step=2, batch_size=32, warmup_steps=64, learning_starts=64,
                         buffer_capacity=20_000)
         algo_kw.update(critic_hidden=(32, 32), actor_hidden=(32, 32))
-        episode_length, eval_envs = 50, 4
+        episode_length, eval_envs = 50, QUICK_EVAL_ENVS
     cfg = TrainConfig(**train_kw)
     env = envs.make(task, cfg.num_envs, episode_length=episode_length, backend=backend, reset=reset)
-    device, shards = eval_placement(eval_device, "auto", eval_envs)  # as tqc_jax.run: eval_shards=auto
+    device, shards = eval_placement(eval_device, eval_shards, eval_envs)  # as tqc_jax.run's eval_shards
     with jax.default_device(device):
         eval_env = envs.make(task, eval_envs // shards, episode_length=episode_length, backend=backend)
     agent = make_tqc(TQCConfig(**algo_kw), env.observation_size, env.action_size)
@@ -280,7 +289,7 @@ def build_ours(spec: str, quick: bool, reset: str = DEFAULT_RESET, eval_device: 
 
 def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache: str | None = None,
                concurrent_compile: bool = True, reset: str = DEFAULT_RESET, background_eval: bool = True,
-               eval_device: str | None = None) -> dict:
+               eval_device: str | None = None, eval_shards: int | str = "auto") -> dict:
     t0 = time.perf_counter()
     import jax
     import numpy as np
@@ -297,7 +306,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
     t_import = time.perf_counter() - t0
 
-    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset, eval_device)
+    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset, eval_device, eval_shards)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
@@ -502,6 +511,15 @@ def _run_child(args_list: list[str], out: Path, name: str, timeout: float) -> di
     return None
 
 
+def _eval_shards_arg(value: str) -> int | str:
+    """--eval-shards: auto or a positive whole number (whether it divides the eval envs is checked before the runs)."""
+    if value == "auto":
+        return value
+    if not value.isdigit() or int(value) < 1:
+        raise argparse.ArgumentTypeError(f"{value!r} is invalid: must be auto or a positive whole number")
+    return int(value)
+
+
 def _child_main(argv: list[str]) -> None:
     p = argparse.ArgumentParser()
     p.add_argument("kind")
@@ -517,6 +535,7 @@ def _child_main(argv: list[str]) -> None:
     p.add_argument("--reset", default=DEFAULT_RESET, choices=["fresh", "pool"])
     p.add_argument("--wait-for-eval-compile", action="store_true")
     p.add_argument("--eval-device", default=None, choices=["cpu"])
+    p.add_argument("--eval-shards", default="auto", type=_eval_shards_arg)
     a = p.parse_args(argv)
     try:
         if a.kind == "brax":
@@ -524,7 +543,8 @@ def _child_main(argv: list[str]) -> None:
         elif a.kind == "ours":
             result = child_ours(a.what, a.budget_s, a.eval_every_s, a.quick, a.compilation_cache,
                                 concurrent_compile=not a.sequential_compile, reset=a.reset,
-                                background_eval=not a.wait_for_eval_compile, eval_device=a.eval_device)
+                                background_eval=not a.wait_for_eval_compile, eval_device=a.eval_device,
+                                eval_shards=a.eval_shards)
         else:
             task, backend = a.what.split(":")
             result = child_probe(task, backend, a.num_envs, a.quick)
@@ -671,6 +691,9 @@ def main(argv: list[str]) -> None:
     p.add_argument("--eval-device", default=None, choices=["cpu"],
                    help="ours: evaluate on the host's CPU in a thread beside training (eval_device=cpu); a curve "
                         "point's wall_s is then when its parameters were trained, result_s when its return was known")
+    p.add_argument("--eval-shards", default="auto", type=_eval_shards_arg,
+                   help="ours, with --eval-device cpu: the evaluation's shards, each in its own thread (tqc_jax.run's "
+                        "eval_shards; auto: at most half the host's cores, 8 of 16 envs for 128 on 16 cores)")
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -688,6 +711,14 @@ def main(argv: list[str]) -> None:
         cache += ["--reset", a.reset]
         cache += ["--wait-for-eval-compile"] if a.wait_for_eval_compile else []
         cache += ["--eval-device", a.eval_device] if a.eval_device else []
+        cache += ["--eval-shards", str(a.eval_shards)] if a.eval_shards != "auto" else []
+        if a.eval_shards != "auto":  # checked here, before any run starts, as tqc_jax.run checks it
+            if not a.eval_device:
+                raise SystemExit(f"--eval-shards {a.eval_shards} needs --eval-device cpu: an evaluation in line "
+                                 "runs in one piece")
+            if (QUICK_EVAL_ENVS if a.quick else EVAL_ENVS) % a.eval_shards:
+                raise SystemExit(f"--eval-shards {a.eval_shards} is invalid: must be auto or a positive divisor of "
+                                 f"the {QUICK_EVAL_ENVS if a.quick else EVAL_ENVS} eval envs")
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

@@ -1117,6 +1117,32 @@ def test_benchmark_preset_settings_replace_the_named_presets_fields_and_bad_ones
         bench._preset_settings("Z/num_envs=8")
 
 
+def test_benchmark_eval_shards_reach_the_trainer_and_bad_ones_fail_before_any_run(tmp_path, monkeypatch):
+    """trainer_vs_brax's --eval-shards (tqc_jax.run's eval_shards for a sweep): the CPU evaluation is split into
+    that many shards of eval_envs / shards envs; without --eval-device cpu, or not dividing the eval envs, it
+    fails by name before any child starts (a sweep that died after its first run would lose the call)."""
+    bench = _trainer_vs_brax()
+    *_, trainer = bench.build_ours("pendulum:F", True, eval_device="cpu", eval_shards=2)
+    assert trainer.evaluate.shards == 2
+    from tqc_jax.run import usable_cpus
+    from tqc_jax.train import auto_eval_shards
+
+    *_, trainer = bench.build_ours("pendulum:F", True, eval_device="cpu")  # auto, as tqc_jax.run's default
+    assert trainer.evaluate.shards == auto_eval_shards(bench.QUICK_EVAL_ENVS, usable_cpus())
+    started = []
+    monkeypatch.setattr(bench, "_run_child", lambda *a, **k: started.append(a))
+    base = ["ours", "--runs", "pendulum:F", "--budget-s", "1", "--quick", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"--eval-shards 2 needs --eval-device cpu"):
+        bench.main(base + ["--eval-shards", "2"])
+    with pytest.raises(SystemExit, match=r"--eval-shards 3 is invalid: must be auto or a positive divisor of the 4"):
+        bench.main(base + ["--eval-device", "cpu", "--eval-shards", "3"])
+    assert not started
+    bench.main(base + ["--eval-device", "cpu", "--eval-shards", "2"])
+    assert len(started) == 1
+    child_args = started[0][0]
+    assert child_args[child_args.index("--eval-shards") + 1] == "2"
+
+
 def test_benchmark_summary_times_a_background_evaluation_by_when_its_return_was_known(tmp_path, monkeypatch):
     """With eval_device=cpu a return is known after the parameters it scored were trained: "best <= 60 s" and
     the plot count it when known (a 6,900 known at 70 s is not a return by 60 s); the goal column gives both."""
