@@ -255,11 +255,12 @@ def test_truncate_actor_uses_the_kept_atoms(key):
     _, m_trunc = jit_update(tiny_tqc(truncate_actor=True))(state, batch)
     assert float(m_trunc["actor_loss"]) > float(m_plain["actor_loss"])  # −(smaller mean) is a larger loss
     assert obs.shape == (4, OBS)
-    # a Python int drop count, eager (static: no mask), as a user adjusting d from Python passes it: the same
-    # update as the traced one (it used to fail on the missing mask)
+    # a Python int drop count (static: no mask), as a user adjusting d from Python passes it: the same update as
+    # the traced one (it used to fail on the missing mask). The state is closed over, so the int stays a Python int
+    # inside the jitted update, as in an eager call (which runs op by op: about 8 s on 2 CPU cores, this 1 s)
     tqc = agent_for(tiny_tqc(truncate_actor=True))
     as_int = state._replace(hparams=state.hparams._replace(n_dropped_per_critic=int(state.hparams.n_dropped_per_critic)))
-    _, m_int = tqc.update_fn(as_int, batch)
+    _, m_int = jax.jit(lambda b: tqc.update_fn(as_int, b))(batch)
     np.testing.assert_allclose(float(m_int["actor_loss"]), float(m_trunc["actor_loss"]), rtol=1e-5)
 
 
