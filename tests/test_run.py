@@ -34,11 +34,25 @@ def tiny_cfg(run_dir, *extra):
         return compose("config", overrides=TINY + [f"run_dir={run_dir}", *extra])
 
 
-def test_cli_trains_and_writes_the_run_directory(tmp_path):
-    run_dir = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}"],
-                            capture_output=True, text=True, timeout=600, cwd=REPO)
-    assert result.returncode == 0, result.stderr[-3000:]
+def test_cli_trains_writes_the_run_directory_and_a_second_seed_loads_its_compiled_programs(tmp_path):
+    """Seed 0 through the CLI: the run directory's files, the progress bar, the checkpoint and the policy. Seed 1
+    with the same compilation cache compiles nothing anew and trains on its own seed (one pair of runs for both,
+    which were two tests of three runs)."""
+    cache = tmp_path / "xla"
+    entries = lambda: sorted(p.name for p in cache.glob("*-cache"))  # noqa: E731 (not .lockfile, *-atime)
+    # JAX caches only programs that took >= 1 s to compile; at 0 every program counts, so the
+    # check below does not hang on how fast this machine compiles
+    env = dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+
+    def cli(seed):
+        run_dir = tmp_path / f"seed{seed}"
+        result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}", f"seed={seed}",
+                                 f"compilation_cache={cache}"],
+                                capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+        assert result.returncode == 0, result.stderr[-3000:]
+        return run_dir, result
+
+    run_dir, result = cli(0)
     # the progress bar's line at the end: steps of the total, steps/s, the latest eval return, the ETA (0 s left)
     bars = re.findall(r"\] +([\d,]+)/([\d,]+) +([\d,]+) steps/s +eval return (-?[\d,.]+) +ETA ([\d,]+) s", result.stdout)
     assert bars and bars[-1][0] == bars[-1][1] == "1,024" and bars[-1][4] == "0", result.stdout[-2000:]
@@ -55,26 +69,12 @@ def test_cli_trains_and_writes_the_run_directory(tmp_path):
     action = policy(np.zeros((3, 3), np.float32))
     assert action.shape == (3, 1) and np.abs(np.asarray(action)).max() <= 1
 
-
-def test_a_second_seed_loads_the_first_runs_compiled_programs(tmp_path):
-    cache = tmp_path / "xla"
-    entries = lambda: sorted(p.name for p in cache.glob("*-cache"))  # noqa: E731 (not .lockfile, *-atime)
-    # JAX caches only programs that took >= 1 s to compile; at 0 every program counts, so the
-    # check below does not hang on how fast this machine compiles
-    env = dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    runs = []
-    for seed in (0, 1):
-        run_dir = tmp_path / f"seed{seed}"
-        result = subprocess.run([sys.executable, "-m", "tqc_jax.run", *TINY, f"run_dir={run_dir}", f"seed={seed}",
-                                 f"compilation_cache={cache}", "progress=false"],
-                                capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
-        assert result.returncode == 0, result.stderr[-3000:]
-        runs.append(list(csv.DictReader((run_dir / "metrics.csv").open())))
-        if seed == 0:
-            written = entries()
-            assert {"jit_init", "jit_iteration", "jit_evaluate"} <= {n.split("-")[0] for n in written}
+    written = entries()
+    assert {"jit_init", "jit_iteration", "jit_evaluate"} <= {n.split("-")[0] for n in written}
+    second_dir, _ = cli(1)
     assert entries() == written  # nothing compiled anew for seed 1
-    assert runs[0][-1]["critic_loss"] != runs[1][-1]["critic_loss"]  # and it did train, on its own seed
+    second = list(csv.DictReader((second_dir / "metrics.csv").open()))
+    assert rows[-1]["critic_loss"] != second[-1]["critic_loss"]  # and it did train, on its own seed
 
 
 def test_cli_resume_uses_the_runs_own_config(tmp_path, monkeypatch):
