@@ -1432,7 +1432,8 @@ def test_a_sweeps_default_run_directories_name_the_swept_settings(tmp_path, monk
 def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch):
     """A run that stops with an error after its first evaluation (here a fault in the 12th iteration; an eval at
     256 env steps, the 8th) still leaves its PNG, from the rows written; a plot that fails says so and the run's
-    own error stands."""
+    own error stands. Training waits here for evaluate's compile, which otherwise goes on beside it: on a slow
+    hour it was still compiling at the 8th iteration, that row had no return, so no curve was drawn."""
     import tqc_jax.run as run_module
 
     def failing_at_call_12(iteration, n, state):
@@ -1440,6 +1441,9 @@ def test_the_learning_curve_is_drawn_however_the_run_ends(tmp_path, monkeypatch)
             raise RuntimeError("a fault in iteration 12")
         return iteration(state)
 
+    real = run_module.compile_concurrently
+    monkeypatch.setattr(run_module, "compile_concurrently",
+                        lambda *a, **k: real(*a, **dict(k, wait_for_evaluate=True)))
     _wrap_trainer(monkeypatch, iteration=failing_at_call_12)
     with pytest.raises(RuntimeError, match="a fault in iteration 12"):
         run(tiny_cfg(tmp_path / "f", "eval_every=256", "progress=false"))
