@@ -94,8 +94,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                          warmup_steps=16384, learning_starts=16384, n_step=3),
               algo=dict(n_critics=2, critic_hidden=(256, 256), actor_lr=6e-4, critic_lr=6e-4, alpha_lr=6e-4,
                         critic_layer_norm=True)),
-    # E with twice the envs at half the updates per vector step (the same 2048-batch updates per env step halved:
-    # replay ratio 32 instead of 128) and learning rates 1e-3 (session 38, H200, eval_device=cpu, five seeds:
+    # E with twice the envs at half the updates per vector step (2048-batch updates per env step quartered, 1/16 to
+    # 1/64: replay ratio 32 instead of 128) and learning rates 1e-3 (session 38, H200, eval_device=cpu, five seeds:
     # >= 6,800 trained by 60 s in 4 of 5, known by 60 s in 1 of 5; not yet against E in the same call)
     "F": dict(train=dict(num_envs=1024, unroll_length=1, updates_per_step=16, batch_size=2048,
                          warmup_steps=16384, learning_starts=16384, n_step=3),
@@ -440,6 +440,7 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         compile_mode="concurrent" if concurrent_compile else "sequential", reset=reset,  # earlier files: fresh
         eval_device=eval_device,  # None: in line on the training device (every file before session 23)
         eval_shards=getattr(evaluate, "shards", 1), eval_threads=getattr(evaluate, "threads", 1),
+        eval_shards_setting=eval_shards,  # --eval-shards: auto or the number given
         background_eval_compile=background_eval and concurrent_compile, eval_ready_s=eval_ready_s,  # earlier: waited
         compile_timings=compile_timings,  # filled in by the background thread too (evaluate's, when it ends)
         cache_entries_at_start=cache_entries, compile_s=compile_s,
@@ -585,6 +586,15 @@ def _best_by(curve: list[dict], t: float) -> float | None:
 GOALS = {"ant": (6800, 60), "humanoid": (3600, 50)}
 
 
+def _eval_label(r: dict) -> str:
+    """A run's evaluation in its summary and plot labels: ` (cpu eval)`, with ` in N shards` where --eval-shards set
+    them (not auto), so runs of one spec that differ only there are told apart."""
+    if not r.get("eval_device"):
+        return ""
+    shards = r.get("eval_shards_setting", "auto")  # files before session 38: auto
+    return f" ({r['eval_device']} eval" + (f" in {r['eval_shards']} shards)" if shards != "auto" else ")")
+
+
 def summary(results: list[dict]) -> str:
     lines = ["| run | task | env steps | wall s | first eval s | compile s | steps/s (loop) | env share | best ≤60 s | "
              "best ≤120 s | best | t(≥90% of brax best) | t(≥goal) s |",
@@ -607,7 +617,7 @@ def summary(results: list[dict]) -> str:
 
         lines.append("| " + " | ".join([
             r.get("file", r["name"]) + (f" ({r.get('reset', 'fresh')} reset)" if r.get("impl") == "tqc_jax" else "")
-            + (f" ({r['eval_device']} eval)" if r.get("eval_device") else ""), r["task"],
+            + _eval_label(r), r["task"],
             f(last.get("env_steps")), f(last.get("wall_s"), "{:.0f}"),
             f(_known_s(curve[0]) if curve else None, "{:.1f}"), f(r.get("compile_s"), "{:.1f}"), f(r.get("env_steps_per_s_loop")),
             f(r.get("env_share"), "{:.0%}"), f(_best_by(curve, 60)), f(_best_by(curve, 120)), f(best),
@@ -646,7 +656,7 @@ def plot(results: list[dict], out: Path) -> list[Path]:
             xs = [_known_s(p) for p in r["curve"]]
             ys = [p["eval_return"] for p in r["curve"]]
             style = "--" if r["impl"].startswith("brax") else "-"
-            label = r["file"] + (f" ({r['eval_device']} eval)" if r.get("eval_device") else "")  # as the summary's
+            label = r["file"] + _eval_label(r)  # as the summary's
             ax.plot(xs, ys, style, marker=".", label=label + (f" ({r.get('device', '?')})" if mixed else ""))
         ax.set_xlabel("wall-clock from start until the return was known, s (compilation and evaluation included)")
         ax.set_ylabel("eval return (deterministic, mean of episodes)")
@@ -713,7 +723,7 @@ def main(argv: list[str]) -> None:
         cache += ["--eval-device", a.eval_device] if a.eval_device else []
         cache += ["--eval-shards", str(a.eval_shards)] if a.eval_shards != "auto" else []
         if a.eval_shards != "auto":  # checked here, before any run starts, as tqc_jax.run checks it
-            if not a.eval_device:
+            if not a.eval_device and a.eval_shards > 1:
                 raise SystemExit(f"--eval-shards {a.eval_shards} needs --eval-device cpu: an evaluation in line "
                                  "runs in one piece")
             if (QUICK_EVAL_ENVS if a.quick else EVAL_ENVS) % a.eval_shards:

@@ -1141,6 +1141,12 @@ def test_benchmark_eval_shards_reach_the_trainer_and_bad_ones_fail_before_any_ru
     assert len(started) == 1
     child_args = started[0][0]
     assert child_args[child_args.index("--eval-shards") + 1] == "2"
+    # runs of one spec that differ only in the shards set are told apart in the summary (and the plot's legend)
+    curve = [dict(wall_s=20.0, result_s=28.0, env_steps=1, eval_return=3000.0)]
+    runs = [dict(name=n, file="ant_F", impl="tqc_jax", task="ant", eval_device="cpu", eval_shards=k, curve=curve,
+                 **({} if k == 8 else dict(eval_shards_setting=k))) for n, k in (("auto", 8), ("set", 16))]
+    rows = [x for x in bench.summary(runs).splitlines() if x.startswith("| ant_F")]
+    assert "(cpu eval) |" in rows[0] and "(cpu eval in 16 shards) |" in rows[1]
 
 
 def test_benchmark_summary_times_a_background_evaluation_by_when_its_return_was_known(tmp_path, monkeypatch):

@@ -14,18 +14,24 @@
 # out of the summary), so no measured run pays a cold compile (session 38's first run of E did: 35.9 s).
 # EVAL_SHARDS=N: the CPU evaluation in N shards (default auto: 8 for 128 eval envs on 16 cores); session 38's F runs
 # knew a return 7-8 s after the parameters it scored were trained, which is what "known by 60 s" pays.
-# Session 38's A/B of E against F in one call, warm, seeds interleaved (two calls on one machine, about 8 min each):
-#   EVAL_DEVICE=cpu WARM=ant:E:positional:9,ant:F:positional:9 RUNS="ant:E:positional:0,ant:F:positional:0,ant:E:positional:1,ant:F:positional:1,ant:E:positional:2,ant:F:positional:2" bash benchmarks/calls/ant_sweep.sh
-#   EVAL_DEVICE=cpu RUNS="ant:E:positional:3,ant:F:positional:3,ant:E:positional:4,ant:F:positional:4" bash benchmarks/calls/ant_sweep.sh
+# The A/B of E against F after session 38, warm, seeds interleaved: two calls back to back on one machine (WARM's two
+# cold compiles take ~130 s of the first, a warm run ~80 s; the cache in /tmp stays for the second call):
+#   EVAL_DEVICE=cpu WARM=ant:E:positional:9,ant:F:positional:9 RUNS="ant:E:positional:0,ant:F:positional:0,ant:E:positional:1,ant:F:positional:1" bash benchmarks/calls/ant_sweep.sh
+#   EVAL_DEVICE=cpu RUNS="ant:E:positional:2,ant:F:positional:2,ant:E:positional:3,ant:F:positional:3,ant:E:positional:4,ant:F:positional:4" bash benchmarks/calls/ant_sweep.sh
+# Specs are split on commas: a tuple setting such as critic_hidden=(512,512) cannot be given here.
 # and the shards' effect on that lag, F again with 16 shards (against the first call's F seeds 0-2):
 #   EVAL_DEVICE=cpu EVAL_SHARDS=16 WARM=ant:F:positional:9 RUNS="ant:F:positional:0,ant:F:positional:1,ant:F:positional:2" bash benchmarks/calls/ant_sweep.sh
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 B=${B:-62}
+w=0
 for spec in ${WARM//,/ }; do
+  w=$((w + 1)); rm -rf /tmp/warm/$w  # a warm-up that wrote no result failed (a typo in the spec, say): say so
   python benchmarks/trainer_vs_brax.py ours --runs "$spec" --budget-s 1 --wait-for-eval-compile \
-    ${EVAL_DEVICE:+--eval-device $EVAL_DEVICE} ${EVAL_SHARDS:+--eval-shards $EVAL_SHARDS} --compilation-cache /tmp/tqc_cc --out /tmp/warm >> $OUT/logs/warm.log 2>&1
-  echo "warmed $spec at $SECONDS s"
+    ${EVAL_DEVICE:+--eval-device $EVAL_DEVICE} ${EVAL_SHARDS:+--eval-shards $EVAL_SHARDS} --compilation-cache /tmp/tqc_cc \
+    --out /tmp/warm/$w >> $OUT/logs/warm.log 2>&1
+  if ls /tmp/warm/$w/*.json > /dev/null 2>&1; then echo "warmed $spec at $SECONDS s"
+  else echo "WARM $spec FAILED (logs/warm.log): runs of its shapes compile cold"; fi
 done
 RUNS=${RUNS:-"ant:C:positional:1,ant:C/actor_lr=1e-3/critic_lr=1e-3/alpha_lr=1e-3:positional:1,ant:C/gamma=0.997:positional:1,ant:C/num_envs=1024/updates_per_step=16:positional:1,ant:C/batch_size=1024/updates_per_step=64:positional:1,ant:C/critic_layer_norm=True:positional:1"}
 for spec in ${RUNS//,/ }; do  # one at a time, so a call that runs long still returns the runs it finished
