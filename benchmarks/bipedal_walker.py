@@ -134,16 +134,15 @@ def lane_overrides(settings: list[dict[str, float]], seeds_per_setting: int) -> 
 
 
 def run_ours(task: str, seeds: list[int], budget: float, envs: int, out: Path, extra: list[str],
-             settings: list[dict[str, float]] | None = None, resume: bool = False) -> list[dict]:
+             settings: list[dict[str, float]] | None = None, before: dict[int, dict] | None = None) -> list[dict]:
     """One process: one seed, or several consecutive seeds as vmapped lanes (`num_seeds`); a result per seed.
     With `settings` (K of them), the lanes are K blocks of len(seeds) // K, block i with setting i.
-    `resume`: continue the run that an earlier call of the same seeds left in `out` (stopped by its wall-clock
-    limit with a checkpoint; `resume=` keeps its settings, so `extra` and `settings` are the earlier part's); the
-    results count the whole run, its wall-clock summed over the parts."""
+    `before` (--resume: `earlier_parts`' results per seed): continue the run that an earlier call of the same seeds
+    left in `out` (stopped by its wall-clock limit with a checkpoint; `resume=` keeps its settings, so `extra` and
+    `settings` are the earlier part's); the results count the whole run, its wall-clock summed over the parts."""
     if len(seeds) > 1 and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise SystemExit(f"--lanes needs consecutive seeds (lane s is seed first + s); got {seeds}")
     run_dir = run_dir_of(out, task, seeds)
-    before = earlier_parts(out, task, seeds, run_dir) if resume else None
     env = "bipedal_walker" if task == "easy" else "bipedal_walker_hardcore"
     stop = ["solved_return=300", "max_episodes=400"] if task == "easy" else ["max_episodes=1000"]
     cmd = [sys.executable, "-m", "tqc_jax.run", f"env={env}", "algo=tqc_plus", f"seed={seeds[0]}",
@@ -403,12 +402,14 @@ def main(argv: list[str]) -> None:
         if a.resume and (extra or settings):
             raise SystemExit("--resume continues the earlier part's runs with their own settings: drop --extra and "
                              "--settings")
-        if a.resume:  # every group checked before any starts (with --parallel, a refusal in one thread comes late)
-            for g in [seeds] if a.lanes else [[s] for s in seeds]:
-                earlier_parts(a.out, a.what, g, run_dir_of(a.out, a.what, g))
+        earlier = {}  # --resume: every group checked before any starts (with --parallel, a refusal in one thread
+        if a.resume:  # would come after the others had started)
+            earlier = {tuple(g): earlier_parts(a.out, a.what, g, run_dir_of(a.out, a.what, g))
+                       for g in ([seeds] if a.lanes else [[s] for s in seeds])}
 
         def group(group_seeds: list[int]) -> list[dict]:
-            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings, resume=a.resume)
+            rs = run_ours(a.what, group_seeds, a.budget_s, a.envs, a.out, extra, settings,
+                          before=earlier.get(tuple(group_seeds)))
             for r in rs:
                 r["concurrent_runs"] = len(seeds) if a.parallel else 1
                 (a.out / f"ours_{a.what}_s{r['seed']}.json").write_text(json.dumps(r, indent=1))

@@ -306,7 +306,8 @@ def child_ours(spec: str, budget: float, eval_every_s: float, quick: bool, cache
         cache_entries = len(list(Path(cache).expanduser().glob("*-cache")))
     t_import = time.perf_counter() - t0
 
-    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset, eval_device, eval_shards)
+    task, preset_name, backend, seed, train_kw, algo_kw, cfg, env, trainer = build_ours(spec, quick, reset, eval_device,
+                                                                                        eval_shards)
     t_envs = time.perf_counter() - t0 - t_import
     eval_key = jax.random.key(10_000 + seed)
     eval_ready_s = None  # when evaluate's compile ended, from the start (background compile only)
@@ -726,9 +727,10 @@ def main(argv: list[str]) -> None:
             if not a.eval_device and a.eval_shards > 1:
                 raise SystemExit(f"--eval-shards {a.eval_shards} needs --eval-device cpu: an evaluation in line "
                                  "runs in one piece")
-            if (QUICK_EVAL_ENVS if a.quick else EVAL_ENVS) % a.eval_shards:
+            eval_envs = QUICK_EVAL_ENVS if a.quick else EVAL_ENVS
+            if eval_envs % a.eval_shards:
                 raise SystemExit(f"--eval-shards {a.eval_shards} is invalid: must be auto or a positive divisor of "
-                                 f"the {QUICK_EVAL_ENVS if a.quick else EVAL_ENVS} eval envs")
+                                 f"the {eval_envs} eval envs")
         for spec in a.runs.split(","):
             _parse_spec(spec)
             seen[spec] = seen.get(spec, 0) + 1

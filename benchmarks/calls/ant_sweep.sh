@@ -18,9 +18,9 @@
 # cold compiles take ~130 s of the first, a warm run ~80 s; the cache in /tmp stays for the second call):
 #   EVAL_DEVICE=cpu WARM=ant:E:positional:9,ant:F:positional:9 RUNS="ant:E:positional:0,ant:F:positional:0,ant:E:positional:1,ant:F:positional:1" bash benchmarks/calls/ant_sweep.sh
 #   EVAL_DEVICE=cpu RUNS="ant:E:positional:2,ant:F:positional:2,ant:E:positional:3,ant:F:positional:3,ant:E:positional:4,ant:F:positional:4" bash benchmarks/calls/ant_sweep.sh
-# Specs are split on commas: a tuple setting such as critic_hidden=(512,512) cannot be given here.
 # and the shards' effect on that lag, F again with 16 shards (against the first call's F seeds 0-2):
 #   EVAL_DEVICE=cpu EVAL_SHARDS=16 WARM=ant:F:positional:9 RUNS="ant:F:positional:0,ant:F:positional:1,ant:F:positional:2" bash benchmarks/calls/ant_sweep.sh
+# Specs are split on commas: a tuple setting such as critic_hidden=(512,512) cannot be given here.
 source benchmarks/calls/device_setup.sh
 mkdir -p $OUT/logs
 B=${B:-62}
