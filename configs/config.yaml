@@ -29,7 +29,7 @@ warmup_steps: 10000
 learning_starts: 10000
 normalize_obs: true
 reward_scale: 1.0
-scan_unroll: 4
+scan_unroll: auto         # the update scan's unroll (auto: 4 on GPU/TPU, where it was measured faster; 1 on the CPU)
 n_step: 1                 # n-step returns, both loops (1: the paper's one-step target)
 split_iteration: false    # on-device only: the iteration as two programs (env steps; updates) compiled in parallel
 # host loop only (gymnasium envs: env=gym env.id=..., env=bipedal_walker, ...); on-device envs refuse other values

@@ -272,6 +272,23 @@ def test_bad_train_config(field, value):
         TrainConfig(**{field: value})
 
 
+def test_scan_unroll_auto_unrolls_the_update_scan_only_off_the_cpu(monkeypatch):
+    """auto: 1 on the CPU backend (this suite's), 4 on a GPU/TPU backend, where unrolling was measured faster;
+    an integer is kept as given, in both loops' settings; another word is refused by name."""
+    from tqc_jax import host_loop, train
+
+    assert TrainConfig().scan_unroll == host_loop.HostConfig().scan_unroll == 1
+    assert TrainConfig(scan_unroll=4).scan_unroll == host_loop.HostConfig(scan_unroll=2).scan_unroll + 2
+    monkeypatch.setattr(train.jax, "default_backend", lambda: "gpu")
+    assert TrainConfig().scan_unroll == host_loop.HostConfig().scan_unroll == train.AUTO_SCAN_UNROLL == 4
+    assert TrainConfig(scan_unroll=1).scan_unroll == 1
+    for make in (TrainConfig, host_loop.HostConfig):
+        with pytest.raises(ValueError, match="scan_unroll='fast' is invalid: must be auto or an integer >= 1"):
+            make(scan_unroll="fast")
+        with pytest.raises(ValueError, match="scan_unroll=0 is invalid: must be an integer >= 1"):
+            make(scan_unroll=0)
+
+
 def test_settings_held_in_or_compared_with_int32_counters_are_refused_from_2_31():
     """A learning_starts past the run (a collect-only run) is allowed, up to the int32 env-step counter."""
     TrainConfig(learning_starts=2**31 - 1, warmup_steps=2**31 - 1)

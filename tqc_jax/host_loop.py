@@ -59,7 +59,7 @@ from tqc_jax import buffer
 from tqc_jax.agent import Agent, AgentState, Transition, mean_metrics
 from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
-from tqc_jax.train import RunningStats, masked_stats_update, n_step_sums
+from tqc_jax.train import RunningStats, masked_stats_update, n_step_sums, resolve_scan_unroll
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +79,7 @@ class HostConfig:
     learning_starts: int | None = None  # env steps before the first update; None: once one batch is stored
     normalize_obs: bool = False
     reward_scale: float = 1.0
-    scan_unroll: int = 4
+    scan_unroll: Any = "auto"  # the update scan's unroll; auto (resolve_scan_unroll): 4 on GPU/TPU, 1 on the CPU
     seed: int = 0
     max_episodes: int | None = None  # stop after this many training episodes (e.g. "within 1000 episodes")
     solved_return: float | None = None  # stop once the mean of the last 10 training episodes reaches this
@@ -105,6 +105,7 @@ class HostConfig:
                                                or not isinstance(self.solved_return, (int, float))
                                                or not math.isfinite(self.solved_return)):
             raise ValueError(f"solved_return={self.solved_return!r} is invalid: must be null or a finite number")
+        object.__setattr__(self, "scan_unroll", resolve_scan_unroll(self.scan_unroll))
         if self.host_scan_steps == "auto":
             object.__setattr__(self, "host_scan_steps",
                                resolve_scan_steps(self.num_envs, self.num_seeds, self.train_freq))

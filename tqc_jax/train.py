@@ -26,6 +26,21 @@ from tqc_jax.buffer import BufferState
 from tqc_jax.config import _check_int
 
 
+AUTO_SCAN_UNROLL = 4  # the update scan's unroll that scan_unroll=auto picks on a GPU/TPU backend
+
+
+def resolve_scan_unroll(setting: Any) -> Any:
+    """`scan_unroll=auto`: 4 on a GPU/TPU backend, where unrolling the update scan was measured faster (+10-15% at
+    batch 256 on an H100/H200, launch-bound small updates: BENCHMARKS "scan unroll 4 vs 1"); 1 on the CPU backend,
+    where it was not (2-core CPU, batch 256: 2 x 256-wide critics 106 against 109 updates/s, the paper's 5 x 512^3
+    12.4 against 12.1) and the program took ~2x as long to compile. Anything else is returned to be checked."""
+    if setting == "auto":
+        return 1 if jax.default_backend() == "cpu" else AUTO_SCAN_UNROLL
+    if isinstance(setting, str):
+        raise ValueError(f"scan_unroll={setting!r} is invalid: must be auto or an integer >= 1")
+    return setting
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Settings of the on-device loop; every field validated with a message naming it."""
@@ -44,7 +59,8 @@ class TrainConfig:
     learning_starts: int = 10_000
     normalize_obs: bool = True
     reward_scale: float = 1.0
-    scan_unroll: int = 4  # lax.scan unroll of the update loop (10-15% at batch 256 on an H100)
+    # lax.scan unroll of the update loop; "auto" (resolve_scan_unroll): 4 on a GPU/TPU backend, 1 on the CPU
+    scan_unroll: Any = "auto"
     seed: int = 0
     # n-step returns: each stored transition sums the discounted rewards of up to n steps of one episode and
     # bootstraps γ^k later (k <= n, fewer where the episode ends first); 1 is the paper's one-step TD target
@@ -56,6 +72,7 @@ class TrainConfig:
     split_iteration: bool = False
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "scan_unroll", resolve_scan_unroll(self.scan_unroll))
         for name, lo in (("num_envs", 1), ("unroll_length", 1), ("batch_size", 1), ("scan_unroll", 1), ("n_step", 1)):
             _check_int(name, getattr(self, name), lo)
         if self.learning_starts is None:
