@@ -32,8 +32,8 @@ AUTO_SCAN_UNROLL = 4  # the update scan's unroll that scan_unroll=auto picks on 
 def resolve_scan_unroll(setting: Any) -> Any:
     """`scan_unroll=auto`: 4 on a GPU/TPU backend, where unrolling the update scan was measured faster (+10-15% at
     batch 256 on an H100/H200, launch-bound small updates: BENCHMARKS "scan unroll 4 vs 1"); 1 on the CPU backend,
-    where it was not (2-core CPU, batch 256: 2 x 256-wide critics 106 against 109 updates/s, the paper's 5 x 512^3
-    12.4 against 12.1) and the program took ~2x as long to compile. Anything else is returned to be checked."""
+    where it was not (`scan_unroll.py --cpu`, 2-core CPU, batch 256: 0.97-1.00x the updates/s of unroll 1 for both
+    network sizes) and the update program took 1.8x as long to compile. Anything else is returned to be checked."""
     if setting == "auto":
         return 1 if jax.default_backend() == "cpu" else AUTO_SCAN_UNROLL
     if isinstance(setting, str):
