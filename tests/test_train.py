@@ -338,8 +338,9 @@ def test_short_pendulum_run_beats_random():
     trainer = make_trainer(env, eval_env, agent, cfg, eval_episode_length=200)
     state = trainer.init(jax.random.key(cfg.seed))
     before = float(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(9))["eval_return_mean"])
-    # 14,336 env steps (224 iterations): seeds 0-4 all evaluate at about -148 there; from about 17k to 24k (the
-    # budget before) a learned swing-up can collapse for a while (seed 2: -875 at 22.5k, -640 at 23.5k)
+    # 14,336 env steps (224 iterations): seeds 0-4 all evaluated at about -148 there (measured at scan_unroll 4, the
+    # CPU's default before auto; the test passes at 1); from about 17k to 24k (the budget before) a learned swing-up
+    # can collapse for a while (seed 2: -875 at 22.5k, -640 at 23.5k)
     for _ in range(14_336 // cfg.env_steps_per_iteration):
         state, _ = trainer.iteration(state)
     after = float(trainer.evaluate(state.agent, state.obs_stats, jax.random.key(9))["eval_return_mean"])
